@@ -1,0 +1,69 @@
+"""Typed configuration: OmegaConf structured configs loaded from YAML plus ``key=value`` overrides.
+
+Every stage declares its config as a dataclass (defaults + one-line docs). ``load_config`` merges a
+YAML file and command-line overrides onto that schema, so an unknown key or a wrong type fails at load
+time, before any work starts, with the offending key in the message. No resolver that evaluates code is
+ever registered.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Sequence, TypeVar
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A config file or override does not match its schema (unknown key, wrong type, bad value)."""
+
+
+def _describe(error: OmegaConfBaseException) -> str:
+    key = getattr(error, "full_key", None) or getattr(error, "key", None)
+    message = str(error).splitlines()[0]
+    return f"config key '{key}': {message}" if key else message
+
+
+def load_config(schema: type[T], path: str | Path | None = None, overrides: Sequence[str] = ()) -> T:
+    """Build a ``schema`` instance from defaults <- YAML file <- ``key=value`` overrides.
+
+    Returns a real dataclass instance (not a DictConfig), so code downstream gets plain typed objects
+    that pickle cleanly into Ray actors.
+    """
+    merged: DictConfig = OmegaConf.structured(schema)
+    try:
+        if path is not None:
+            path = Path(path)
+            if not path.is_file():
+                raise ConfigError(f"config file not found: {path}")
+            merged = OmegaConf.merge(merged, OmegaConf.load(path))
+        bad = [item for item in overrides if "=" not in item]
+        if bad:
+            raise ConfigError(f"override {bad[0]!r} is not of the form key=value")
+        if overrides:
+            merged = OmegaConf.merge(merged, OmegaConf.from_dotlist(list(overrides)))
+        instance = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as error:
+        raise ConfigError(_describe(error)) from None
+    validate = getattr(instance, "validate", None)
+    if callable(validate):
+        validate()
+    return instance  # type: ignore[return-value]
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """A plain nested dict of a config dataclass (for logging, hashing and pickling)."""
+    return dataclasses.asdict(config)
+
+
+def config_hash(config: Any) -> str:
+    """Stable short hash of a config, used to tag runs and cache stages."""
+    import hashlib
+    import json
+
+    payload = json.dumps(to_dict(config), sort_keys=True, default=str).encode()
+    return hashlib.sha256(payload).hexdigest()[:16]

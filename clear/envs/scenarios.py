@@ -1,0 +1,334 @@
+"""Traffic: background IDM/MOBIL vehicles around the ego and the route's scripted scenario actors.
+
+Background traffic lives only in a window around the ego (spawned ahead and behind, removed when it
+falls out of the window), so a 2 km route costs the same per step as a 200 m one: highway-env's
+collision and neighbour searches are O(N^2) in vehicles. Scripted actors implement the scenario
+events of ``RouteSpec``: a cut-in into the ego's lane, a lead vehicle braking hard, a slow lead to
+overtake, traffic merging from on-ramps and a stream of priority traffic on a crossing road.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from highway_env.road.road import LaneIndex, Road
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
+
+from clear.envs.roads import LANE_WIDTH, RouteGeometry
+from clear.envs.routes import RAMP_LENGTH, ScenarioEvent
+
+
+def idm_stop_acceleration(speed: float, distance: float, a_max: float = 3.0, b: float = 5.0,
+                          time_gap: float = 1.0, jam: float = 2.0) -> float:
+    """IDM acceleration towards a standing obstacle ``distance`` metres ahead (a stop line, a lane end)."""
+    desired = jam + speed * time_gap + speed * speed / (2 * np.sqrt(a_max * b))
+    return float(-a_max * (desired / max(distance, 0.1)) ** 2)
+
+
+class NpcVehicle(IDMVehicle):
+    """IDM + MOBIL traffic with a route-local lane lookup and lane-end awareness (lane drops, ramps)."""
+
+    def __init__(self, road: Road, position, geometry: RouteGeometry, heading: float = 0.0,
+                 speed: float = 0.0, target_speed: float | None = None, enable_lane_change: bool = True):
+        self.geometry = geometry
+        super().__init__(road, np.array(position, dtype=float), heading, speed,
+                         target_speed=target_speed, enable_lane_change=enable_lane_change)
+
+    def on_state_update(self) -> None:
+        candidates = self.geometry.lanes_near(self.lane_index) if getattr(self, "lane_index", None) else None
+        if candidates is None:
+            self.lane_index = self.road.network.get_closest_lane_index(self.position, self.heading)
+        else:
+            net = self.road.network
+            self.lane_index = min(candidates, key=lambda i: net.get_lane(i).distance_with_heading(self.position, self.heading))
+        self.lane = self.road.network.get_lane(self.lane_index)
+
+    def _distance_to_lane_end(self) -> float | None:
+        """Metres to the end of the current lane when it does not continue onto a next edge."""
+        _from, _to, lane_id = self.lane_index
+        successors = self.road.network.graph.get(_to, {})
+        if not successors:  # end of the network: the window recycles the vehicle before it gets there
+            return None
+        # Lane ids carry over between main-road edges; the deceleration lane continues onto the exit.
+        if "exit" in successors or any(len(lanes) > lane_id for lanes in successors.values()):
+            return None
+        s, _ = self.lane.local_coordinates(self.position)
+        return self.lane.length - s
+
+    def act(self, action=None) -> None:
+        super().act(action)
+        if self.crashed:
+            return
+        remaining = self._distance_to_lane_end()
+        if remaining is None:
+            return
+        _from, _to, lane_id = self.lane_index
+        if remaining < 160 and lane_id > 0 and self.target_lane_index == self.lane_index:
+            left = (_from, _to, lane_id - 1)
+            if self._safe_to_enter(left):
+                self.target_lane_index = left
+        if self.target_lane_index == self.lane_index:  # still stuck in the ending lane: stop at its end
+            self.action["acceleration"] = min(self.action["acceleration"], idm_stop_acceleration(self.speed, remaining - 3))
+
+    def _safe_to_enter(self, lane_index: LaneIndex) -> bool:
+        front, rear = self.road.neighbour_vehicles(self, lane_index)
+        if front is not None and self.lane_distance_to(front) < 6 + 0.5 * self.speed:
+            return False
+        if rear is not None:
+            gap = -self.lane_distance_to(rear)
+            if gap < 6 + 0.5 * rear.speed:
+                return False
+            braking = self.acceleration(ego_vehicle=rear, front_vehicle=self)
+            if braking < -4.0:
+                return False
+        return True
+
+
+class CutInVehicle(NpcVehicle):
+    """Drives in the lane next to the ego and cuts into the ego's lane when just ahead of it."""
+
+    def __init__(self, *args, ego: Vehicle, trigger_gap: tuple[float, float] = (10.0, 20.0), **kwargs):
+        super().__init__(*args, enable_lane_change=False, **kwargs)
+        self.ego = ego
+        self.trigger_gap = trigger_gap
+        self.triggered = False
+
+    def act(self, action=None) -> None:
+        if not self.triggered:
+            # Pace the ego slightly slower so it closes in, and cut in only when the speed
+            # difference leaves a careful driver time to react (a fair scenario, not a trap).
+            self.target_speed = 0.9 * max(self.ego.speed, 8.0)
+            gap = self.position[0] - self.ego.position[0]
+            ego_lane = self.ego.lane_index
+            same_edge = ego_lane[:2] == self.lane_index[:2]
+            fair = self.ego.speed - self.speed < 4.0
+            if same_edge and fair and abs(ego_lane[2] - self.lane_index[2]) == 1 and self.trigger_gap[0] < gap < self.trigger_gap[1]:
+                self.target_lane_index = ego_lane
+                self.triggered = True
+        super().act(action)
+
+
+class HardBrakeVehicle(NpcVehicle):
+    """A lead vehicle that brakes hard to a stop when the ego follows closely, waits, then drives on."""
+
+    BRAKE = 7.0  # m/s^2
+    WAIT = 2.0  # s standing still
+
+    def __init__(self, *args, ego: Vehicle, trigger_gap: float = 30.0, **kwargs):
+        super().__init__(*args, enable_lane_change=False, **kwargs)
+        self.ego = ego
+        self.trigger_gap = trigger_gap
+        self.phase = "cruise"
+        self.stopped_for = 0.0
+
+    def act(self, action=None) -> None:
+        super().act(action)
+        gap = self.position[0] - self.ego.position[0]
+        if self.phase == "cruise" and self.ego.lane_index == self.lane_index and 0 < gap < self.trigger_gap:
+            self.phase = "brake"
+        if self.phase == "brake":
+            self.action["acceleration"] = -self.BRAKE
+            if self.speed <= 0.05:
+                self.phase = "wait"
+        if self.phase == "wait":
+            self.action["acceleration"] = -self.speed
+            if self.stopped_for >= self.WAIT:
+                self.phase = "resume"
+
+    def step(self, dt: float) -> None:
+        if self.phase == "wait":
+            self.stopped_for += dt
+        super().step(dt)
+
+
+@dataclass
+class TrafficConfigView:
+    """The traffic settings the manager needs (a slice of DriveEnvConfig)."""
+
+    window_behind: float
+    window_ahead: float
+    density_scale: float
+    max_vehicles: int
+
+
+class TrafficManager:
+    """Spawns and recycles traffic around the ego and places the route's scripted actors."""
+
+    def __init__(self, road: Road, geometry: RouteGeometry, ego: Vehicle, rng: np.random.Generator,
+                 settings: TrafficConfigView):
+        self.road, self.geometry, self.ego, self.rng, self.settings = road, geometry, ego, rng, settings
+        self.spec = geometry.spec
+        self.x_offset = RAMP_LENGTH if self.spec.start_on_ramp else 0.0  # route progress of x = 0
+        self.pending_events: list[ScenarioEvent] = list(self.spec.events)
+        self.next_crossing_time = 0.0
+        self.next_ramp_time: dict[int, float] = {k: 0.0 for k in self.spec.on_ramps}
+        self.time = 0.0
+
+    # -- helpers ----------------------------------------------------------------------------------
+    def _main_lane_at(self, x: float) -> tuple[str, str] | None:
+        for _from, tos in self.road.network.graph.items():
+            for _to, lanes in tos.items():
+                if _from.startswith(("r", "c")) or _to == "exit":
+                    continue
+                lane = lanes[0]
+                if lane.start[0] <= x < lane.end[0]:
+                    return (_from, _to)
+        return None
+
+    def _lane_is_clear(self, position: np.ndarray, lane_index: LaneIndex, gap: float) -> bool:
+        lane = self.road.network.get_lane(lane_index)
+        s0, _ = lane.local_coordinates(position)
+        for v in self.road.vehicles:
+            s, lat = lane.local_coordinates(v.position)
+            if abs(lat) < LANE_WIDTH and abs(s - s0) < gap:
+                return False
+        return True
+
+    def _spawn(self, cls, lane_index: LaneIndex, s: float, speed: float, target_speed: float | None = None,
+               **kwargs) -> Vehicle:
+        lane = self.road.network.get_lane(lane_index)
+        vehicle = cls(self.road, lane.position(s, 0.0), self.geometry, heading=lane.heading_at(s), speed=speed,
+                      target_speed=target_speed if target_speed is not None else speed, **kwargs)
+        vehicle.lane_index = lane_index
+        vehicle.lane = lane
+        vehicle.target_lane_index = lane_index
+        vehicle.randomize_behavior()
+        self.road.vehicles.append(vehicle)
+        return vehicle
+
+    def _background_speed(self, lane_index: LaneIndex) -> float:
+        limit = self.road.network.get_lane(lane_index).speed_limit or 25.0
+        lo, hi = self.spec.traffic_speed_ratio
+        return float(self.rng.uniform(lo, hi) * limit)
+
+    # -- populate -----------------------------------------------------------------------------------
+    def populate(self) -> None:
+        """Initial traffic in the whole window; keeps a clear zone around the ego's start."""
+        ego_x = self.ego.position[0]
+        x = ego_x - self.settings.window_behind
+        while x < ego_x + self.settings.window_ahead:
+            self._spawn_background_at(x, clear_of_ego=True)
+            x += 1000.0 / max(self.spec.traffic_density * self.settings.density_scale, 1e-6)
+        self.update(0.0)
+
+    def _spawn_background_at(self, x: float, clear_of_ego: bool) -> None:
+        if self.spec.traffic_density <= 0 or len(self.road.vehicles) > self.settings.max_vehicles:
+            return
+        edge = self._main_lane_at(x)
+        if edge is None:
+            return
+        lanes = self.road.network.graph[edge[0]][edge[1]]
+        lane_id = int(self.rng.integers(0, len(lanes)))
+        lane_index = (edge[0], edge[1], lane_id)
+        lane = lanes[lane_id]
+        s = x - lane.start[0] + float(self.rng.uniform(-5, 5))
+        if not 0 <= s < lane.length:
+            return
+        position = lane.position(s, 0.0)
+        if clear_of_ego and np.linalg.norm(position - self.ego.position) < 30:
+            return
+        speed = self._background_speed(lane_index)
+        if self._lane_is_clear(position, lane_index, gap=12 + 0.8 * speed):
+            self._spawn(NpcVehicle, lane_index, s, speed)
+
+    # -- per step -------------------------------------------------------------------------------------
+    def update(self, dt: float) -> None:
+        """Recycle traffic out of the window, refill it, and trigger events near the ego."""
+        self.time += dt
+        ego_x = self.ego.position[0]
+        lo, hi = ego_x - self.settings.window_behind, ego_x + self.settings.window_ahead
+        kept = []
+        for v in self.road.vehicles:
+            if v is self.ego:
+                kept.append(v)
+                continue
+            lane = v.lane
+            s, _ = lane.local_coordinates(v.position)
+            finished = v.lane_index[0] in ("c0",) and s > lane.length - 1 or v.lane_index[1] == "exit" and s > lane.length - 5
+            # Traffic that crashed among itself is removed at once: a wreck no scenario asked for
+            # would block lanes and turn every route into a blocked-lane scenario.
+            if lo - 20 <= v.position[0] <= hi + 20 and not finished and not v.crashed:
+                kept.append(v)
+        self.road.vehicles[:] = kept
+        # Refill: one spawn attempt per step at each window edge keeps the density steady.
+        if dt > 0:
+            rate = self.spec.traffic_density * self.settings.density_scale / 1000.0
+            ego_speed = max(self.ego.speed, 1.0)
+            if self.rng.random() < min(1.0, rate * ego_speed * dt * 4):
+                self._spawn_background_at(hi - float(self.rng.uniform(0, 30)), clear_of_ego=True)
+            if self.rng.random() < min(1.0, rate * 5.0 * dt * 4):
+                self._spawn_background_at(lo + float(self.rng.uniform(0, 20)), clear_of_ego=True)
+        self._trigger_events()
+        self._feed_on_ramps()
+        self._feed_crossing()
+
+    def _ego_progress(self) -> float:
+        return self.ego.position[0] + self.x_offset
+
+    def _trigger_events(self) -> None:
+        progress = self._ego_progress()
+        while self.pending_events and self.pending_events[0].at - progress < 120:
+            event = self.pending_events.pop(0)
+            self._place_event(event, progress)
+
+    def _place_event(self, event: ScenarioEvent, progress: float) -> None:
+        ego_lane = self.ego.lane_index
+        x = max(event.at, progress + 40.0) - self.x_offset
+        edge = self._main_lane_at(x)
+        if edge is None:
+            return
+        lanes = self.road.network.graph[edge[0]][edge[1]]
+        valid = self.geometry.valid_lanes(edge) or tuple(range(len(lanes)))
+        if event.kind in ("hard_brake", "slow_lead"):
+            lane_id = ego_lane[2] if ego_lane[:2] == edge and ego_lane[2] in valid else valid[0]
+        else:  # cut_in: from the lane beside the ego's
+            ego_id = ego_lane[2] if ego_lane[:2] == edge else valid[0]
+            options = [i for i in (ego_id - 1, ego_id + 1) if 0 <= i < len(lanes)]
+            if not options:
+                return
+            lane_id = int(self.rng.choice(options))
+        lane_index = (edge[0], edge[1], lane_id)
+        lane = lanes[lane_id]
+        s = x - lane.start[0]
+        position = lane.position(s, 0.0)
+        limit = lane.speed_limit or 20.0
+        # Make room: scripted actors replace background traffic right around them.
+        self.road.vehicles[:] = [v for v in self.road.vehicles if v is self.ego or np.linalg.norm(v.position - position) > 15]
+        if event.kind == "slow_lead":
+            speed = event.speed if event.speed > 0 else 0.3 * limit
+            self._spawn(NpcVehicle, lane_index, s, speed, target_speed=speed, enable_lane_change=False)
+        elif event.kind == "hard_brake":
+            speed = 0.8 * limit
+            self._spawn(HardBrakeVehicle, lane_index, s, speed, ego=self.ego)
+        elif event.kind == "cut_in":
+            speed = max(0.85 * max(self.ego.speed, 8.0), 6.0)  # the ego slowly catches up, then it cuts in
+            self._spawn(CutInVehicle, lane_index, s, speed, target_speed=speed, ego=self.ego)
+
+    def _feed_on_ramps(self) -> None:
+        ego_x = self.ego.position[0]
+        for k in self.spec.on_ramps:
+            ramp = ("r" + str(k), "m" + str(k), 0)
+            lane = self.road.network.get_lane(ramp)
+            join_x = lane.end[0]
+            if not (-100 < join_x - ego_x < 250) or self.time < self.next_ramp_time[k]:
+                continue
+            speed = 0.7 * (lane.speed_limit or 20.0)
+            if self._lane_is_clear(lane.position(0.0, 0.0), ramp, gap=25):
+                self._spawn(NpcVehicle, ramp, 0.0, speed)
+            self.next_ramp_time[k] = self.time + float(self.rng.uniform(4, 8))
+
+    def _feed_crossing(self) -> None:
+        crossing = self.geometry.crossing
+        if crossing is None or self.time < self.next_crossing_time:
+            return
+        if not -30 < crossing.x - self.ego.position[0] < 160:
+            return
+        lane = self.road.network.get_lane(crossing.lane_index)
+        speed = float(lane.speed_limit * self.rng.uniform(0.8, 1.0))
+        if self._lane_is_clear(lane.position(0.0, 0.0), crossing.lane_index, gap=15):
+            self._spawn(NpcVehicle, crossing.lane_index, 0.0, speed, enable_lane_change=False)
+        # Gaps between priority vehicles: sometimes too short to cross, sometimes long enough.
+        self.next_crossing_time = self.time + float(self.rng.uniform(2.0, 7.0))
+
