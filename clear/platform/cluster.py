@@ -1,0 +1,98 @@
+"""Connecting to Ray: an embedded single-machine cluster or an existing heterogeneous one.
+
+Why: the paper's pipeline pins simulators and the learner to different machines through Ray custom
+resources (e.g. ``accelerator_type:V100`` for simulator nodes). Locally the embedded node advertises
+the same resource tags (``sim``, ``learner``), so exactly the same actor placement code runs on a
+laptop and on the cluster; only ``ClusterConfig`` changes.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import ray
+
+from clear.config import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def _default_local_resources() -> dict[str, float]:
+    return {"sim": 2.0, "learner": 1.0}
+
+
+@dataclass
+class ClusterConfig:
+    """Where the Ray cluster is and which resource tags route actors to simulator / learner nodes."""
+
+    # Ray address of an existing cluster ("auto", "ray://host:10001", "host:6379"); None starts an embedded local Ray.
+    address: str | None = None
+    # CPUs the embedded local node offers (ignored when joining an existing cluster).
+    num_cpus: int = 2
+    # Start Ray's dashboard with the embedded node (costs ~0.3 GiB of memory and a port).
+    include_dashboard: bool = False
+    # Interface the embedded dashboard binds; keep it on loopback unless it must be reachable.
+    dashboard_host: str = "127.0.0.1"
+    # Custom resource every simulator actor requires (on a real cluster e.g. "accelerator_type:V100").
+    simulator_resource: str = "sim"
+    # Custom resource the learner actor requires (the node with the training accelerator).
+    learner_resource: str = "learner"
+    # Custom resources the embedded local node advertises, so the same placement code runs on one machine.
+    local_resources: dict[str, float] = field(default_factory=_default_local_resources)
+    # Ray namespace for named actors and jobs of this project.
+    namespace: str = "clear"
+
+    def validate(self) -> None:
+        """Raise ``ConfigError`` (a ``ValueError``) naming the first bad field."""
+        if self.address is not None and not self.address.strip():
+            raise ConfigError("ClusterConfig.address must be None (embedded local Ray) or a non-empty address")
+        if self.num_cpus < 1:
+            raise ConfigError(f"ClusterConfig.num_cpus must be >= 1, got {self.num_cpus}")
+        for name in ("simulator_resource", "learner_resource", "namespace", "dashboard_host"):
+            if not str(getattr(self, name)).strip():
+                raise ConfigError(f"ClusterConfig.{name} must be a non-empty string")
+        for tag, amount in self.local_resources.items():
+            if not str(tag).strip():
+                raise ConfigError("ClusterConfig.local_resources has an empty resource name")
+            if amount < 0:
+                raise ConfigError(f"ClusterConfig.local_resources[{tag!r}] must be >= 0, got {amount}")
+        if self.address is None:
+            # An embedded node lacking a tag would leave the actors that need it pending forever.
+            for name in ("simulator_resource", "learner_resource"):
+                tag = getattr(self, name)
+                if self.local_resources.get(tag, 0) <= 0:
+                    raise ConfigError(
+                        f"ClusterConfig.{name}={tag!r} is not offered by local_resources "
+                        f"{dict(self.local_resources)}; actors needing it could never be scheduled locally"
+                    )
+
+
+def connect(config: ClusterConfig | None = None) -> None:
+    """Initialise Ray for this process according to ``config`` (idempotent).
+
+    If Ray is already initialised (a test fixture, a notebook, or a caller that connected first), the
+    existing connection is kept as is: re-initialising would detach actors created so far.
+    """
+    config = config if config is not None else ClusterConfig()
+    config.validate()
+    if ray.is_initialized():
+        log.info("Ray already initialised; keeping the existing connection")
+        return
+    if config.address is None:
+        ray.init(
+            num_cpus=config.num_cpus,
+            resources=dict(config.local_resources),
+            include_dashboard=config.include_dashboard,
+            dashboard_host=config.dashboard_host,
+            namespace=config.namespace,
+        )
+    else:
+        ray.init(address=config.address, namespace=config.namespace)
+    log.info("Ray connected; cluster resources: %s", ray.cluster_resources())
+
+
+def shutdown() -> None:
+    """Disconnect from Ray (and stop the embedded cluster, if this process started one)."""
+    if ray.is_initialized():
+        ray.shutdown()

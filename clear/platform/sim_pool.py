@@ -1,0 +1,669 @@
+"""Simulator side of CLEAR's heterogeneous pipeline: batched env actors pinned to simulator nodes.
+
+Why: simulators (highway-env locally, CARLA at scale) run on their own nodes, selected by a Ray custom
+resource tag, while the learner runs elsewhere. Each ``SimulatorActor`` hosts K gymnasium envs so that
+one remote call steps K envs, amortising Ray's per-call cost (the target is <= 5% overhead over raw env
+stepping). ``SimulatorPool`` fans one call out to every actor, gathers the replies, and turns simulator
+crashes (segfaults, OOM kills, node loss, hangs) into typed ``LostEpisode`` events instead of hangs or
+opaque Ray errors.
+
+Conventions (shared by ``SimulatorActor.step`` and ``SimulatorPool``):
+
+* Env indexing is actor-major: actor ``a`` hosts the global envs ``a*K .. a*K+K-1``; flat action and
+  observation lists follow that order. ``env_factory(global_index)`` builds each env.
+* Autoreset is gymnasium's "same-step" mode: when a step ends an episode (terminated or truncated), the
+  actor resets that env at once. ``reward``/``terminated``/``truncated`` are those of the final
+  transition, ``obs`` is the *first observation of the next episode*, and ``info`` is the reset info
+  plus ``info["final_obs"]`` and ``info["final_info"]`` (the final transition's observation and info).
+* Seeding: ``SimulatorPool.reset(seed)`` gives env ``g`` the seed ``derive_seed(seed, g)``; the n-th
+  autoreset after an explicit reset uses ``derive_seed(episode_root, n)``. Every reset info carries the
+  seed used under ``info["episode_seed"]``. Same seed (and same crash pattern) -> same episodes.
+* Episode ids: the pool numbers episodes per env (0 after the first reset, +1 on every reset,
+  autoreset or loss). ``StepBatch.prev_episode_ids`` is the episode a transition belongs to and
+  ``StepBatch.episode_ids`` the episode of the returned observation; they differ exactly where
+  ``new_episode`` is True, so a consumer can assert that no trajectory mixes two episodes.
+* Lost episodes: if an actor dies or hangs mid-step, its in-flight episodes are gone. The pool waits for
+  Ray to restart it (``max_restarts``), resets its envs, and reports one ``LostEpisode`` per env; those
+  rows have ``lost=True``, ``new_episode=True``, a fresh reset observation, reward 0 and no termination
+  flags. The caller must drop the unfinished trajectory rather than splice it onto the new episode.
+  If the actor cannot come back, ``SimulatorUnavailable`` is raised.
+
+Observations travel as numpy arrays (or dicts of them): Ray deserialises large arrays zero-copy, so they
+arrive read-only; copy before writing into them.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+import ray
+from ray.exceptions import ActorDiedError, ActorUnavailableError, GetTimeoutError, RayActorError
+
+from clear.config import ConfigError
+
+log = logging.getLogger(__name__)
+
+EnvFactory = Callable[[int], gym.Env]
+"""Picklable callable building one env from its global index (use the index for seeding / ports)."""
+
+# Spawn-key branch for the seeds of episodes that replace lost ones, kept apart from autoreset seeds.
+_RECOVERY_STREAM = 2**31 - 1
+# Pause between polls while Ray restarts a dead actor.
+_RESTART_POLL_S = 0.05
+
+
+def derive_seed(root: int | None, *path: int) -> int | None:
+    """A deterministic, well-mixed child seed of ``root`` along ``path``; unseeded (None) stays None."""
+    if root is None:
+        return None
+    return int(np.random.SeedSequence(root, spawn_key=tuple(int(p) for p in path)).generate_state(1)[0])
+
+
+# --------------------------------------------------------------------------------------------------
+# Errors and results
+
+
+class SimulatorUnavailable(RuntimeError):
+    """A simulator actor is gone for good (restarts exhausted, cannot be scheduled, or too slow to restart)."""
+
+    def __init__(self, actor_index: int, reason: str):
+        super().__init__(f"simulator actor {actor_index} is unavailable: {reason}")
+        self.actor_index = actor_index
+        self.reason = reason
+
+    def __reduce__(self):  # keep it picklable despite the two-argument constructor
+        return (type(self), (self.actor_index, self.reason))
+
+
+class MissingExpertError(AttributeError):
+    """The env has no ``expert_action()`` method, so it cannot provide expert labels."""
+
+
+class EnvsNotReset(RuntimeError):
+    """The actor was asked to step envs it never reset: it is a fresh (restarted) process."""
+
+
+@dataclass
+class LostEpisode:
+    """An episode that was in flight on an actor that crashed or hung; its trajectory must be dropped."""
+
+    env_index: int
+    actor_index: int
+    reason: str
+
+
+@dataclass
+class StepBatch:
+    """One step over a set of envs (all envs for ``SimulatorPool.step``), rows in ``env_indices`` order."""
+
+    # Global env index of each row.
+    env_indices: np.ndarray
+    # Observation to act on next (first observation of a new episode where ``new_episode``).
+    obs: list
+    # Reward of the transition just taken (0 for lost rows).
+    rewards: np.ndarray
+    # The transition ended its episode by termination / truncation (False for lost rows).
+    terminated: np.ndarray
+    truncated: np.ndarray
+    # Per-row info: reset info plus ``final_obs`` / ``final_info`` after an autoreset.
+    infos: list[dict]
+    # The episode in flight was lost to a simulator crash; obs is a fresh reset observation.
+    lost: np.ndarray
+    # ``obs`` starts a new episode (autoreset or loss).
+    new_episode: np.ndarray
+    # Episode id of ``obs``.
+    episode_ids: np.ndarray
+    # Episode id the transition (reward / terminated / truncated) belongs to.
+    prev_episode_ids: np.ndarray
+    # One event per lost row.
+    lost_episodes: list[LostEpisode] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+
+# --------------------------------------------------------------------------------------------------
+# Simulator host: K envs in one process
+
+
+class SimulatorHost:
+    """K gymnasium envs in one process, stepped as a batch with same-step autoreset.
+
+    ``SimulatorActor`` is this class as a Ray actor; benchmarks can also run it in-process to measure
+    raw env cost through identical code.
+    """
+
+    def __init__(self, env_factory: EnvFactory, env_indices: Sequence[int]):
+        self._env_indices = [int(i) for i in env_indices]
+        self._envs = [env_factory(i) for i in self._env_indices]
+        k = len(self._envs)
+        self._roots: list[int | None] = [None] * k  # seed of each env's last explicit reset
+        self._episodes = [0] * k  # autoresets since that reset, per env
+        self._needs_reset = True  # a fresh process has never been reset
+        self._started = time.monotonic()
+        self._env_seconds = 0.0
+        self._steps = 0
+        self._resets = 0
+
+    # --- batched env API ---------------------------------------------------------------------------
+
+    def reset(self, seeds: Sequence[int | None]) -> list[tuple[Any, dict]]:
+        """Reset every env; ``seeds[k]`` seeds env k and roots the seeds of its later autoresets."""
+        self._check_count(seeds, "seeds")
+        results = []
+        for k, seed in enumerate(seeds):
+            self._roots[k] = None if seed is None else int(seed)
+            self._episodes[k] = 0
+            results.append(self._reset_env(k, self._roots[k]))
+        self._needs_reset = False
+        return results
+
+    def step(self, actions: Sequence[Any], with_expert: bool = False) -> list[tuple[Any, float, bool, bool, dict]]:
+        """Step every env once (autoresetting finished ones; see module docstring).
+
+        With ``with_expert`` each info also carries ``expert_action`` for the returned observation,
+        saving a second round trip when collecting expert labels.
+        """
+        self._check_count(actions, "actions")
+        self._require_reset("step")
+        results = []
+        for k, action in enumerate(actions):
+            started = time.perf_counter()
+            obs, reward, terminated, truncated, info = self._envs[k].step(action)
+            self._env_seconds += time.perf_counter() - started
+            self._steps += 1
+            if terminated or truncated:
+                self._episodes[k] += 1
+                final_obs, final_info = obs, info
+                obs, info = self._reset_env(k, derive_seed(self._roots[k], self._episodes[k]))
+                info["final_obs"] = final_obs
+                info["final_info"] = final_info
+            if with_expert:
+                info = dict(info)
+                info["expert_action"] = self._expert_action(k)
+            results.append((obs, float(reward), bool(terminated), bool(truncated), info))
+        return results
+
+    def expert_actions(self) -> list[Any]:
+        """The expert's action for each env's current observation."""
+        self._require_reset("expert_actions")
+        return [self._expert_action(k) for k in range(len(self._envs))]
+
+    def render(self) -> list[np.ndarray]:
+        """One rendered frame per env (the envs must be built with an rgb_array render mode)."""
+        self._require_reset("render")
+        return [env.render() for env in self._envs]
+
+    # --- introspection -----------------------------------------------------------------------------
+
+    def node_id(self) -> str:
+        """Ray node id of the node this actor runs on."""
+        return ray.get_runtime_context().get_node_id()
+
+    def pid(self) -> int:
+        """OS process id of this actor (it changes when Ray restarts the actor)."""
+        return os.getpid()
+
+    def incarnation(self) -> int:
+        """How many times Ray has restarted this actor (0 for the first process)."""
+        context = ray.get_runtime_context()
+        restarts = _gcs_actor_field(context.get_actor_id(), "NumRestarts")
+        if restarts is not None:
+            return int(restarts)
+        return int(context.was_current_actor_reconstructed)  # fallback: only knows "restarted or not"
+
+    def timing(self) -> dict[str, float]:
+        """Cumulative env time, so callers can compute simulator utilisation (env_seconds / uptime_s)."""
+        return {
+            "env_seconds": self._env_seconds,
+            "steps": self._steps,
+            "resets": self._resets,
+            "uptime_s": time.monotonic() - self._started,
+        }
+
+    # --- helpers -----------------------------------------------------------------------------------
+
+    def _reset_env(self, k: int, seed: int | None) -> tuple[Any, dict]:
+        started = time.perf_counter()
+        obs, info = self._envs[k].reset(seed=seed)
+        self._env_seconds += time.perf_counter() - started
+        self._resets += 1
+        info = dict(info)  # never mutate a dict the env may keep
+        info["episode_seed"] = seed
+        return obs, info
+
+    def _expert_action(self, k: int) -> Any:
+        expert = getattr(self._envs[k].unwrapped, "expert_action", None)
+        if not callable(expert):
+            raise MissingExpertError(
+                f"env {self._env_indices[k]} ({type(self._envs[k].unwrapped).__name__}) has no expert_action() "
+                "method; expert labels need an env that exposes one"
+            )
+        return expert()
+
+    def _check_count(self, values: Sequence[Any], what: str) -> None:
+        if len(values) != len(self._envs):
+            raise ValueError(f"expected {len(self._envs)} {what} (one per hosted env), got {len(values)}")
+
+    def _require_reset(self, method: str) -> None:
+        if self._needs_reset:
+            raise EnvsNotReset(
+                f"{method}() called on envs {self._env_indices} before reset(): this actor process is new "
+                "(first start or restart after a crash)"
+            )
+
+
+SimulatorActor = ray.remote(SimulatorHost)
+"""``SimulatorHost`` as a Ray actor class; ``SimulatorPool`` sets its resources and restart policy."""
+
+
+def _gcs_actor_field(actor_id_hex: str, key: str) -> Any:
+    """One field of an actor's GCS record (e.g. "State", "NumRestarts"), or None if unavailable.
+
+    Uses Ray's private state API (pinned Ray 2.60); callers must work when it returns None.
+    """
+    try:
+        from ray._private import state
+
+        return state.actors(actor_id=actor_id_hex).get(key)
+    except Exception:  # noqa: BLE001 - a best-effort hint, never a failure
+        return None
+
+
+# --------------------------------------------------------------------------------------------------
+# Pool
+
+
+@dataclass
+class SimPoolConfig:
+    """How many simulator actors to run, what each needs, and how crashes are handled."""
+
+    # Number of simulator actors (processes).
+    num_actors: int = 1
+    # Envs hosted by each actor and stepped in one remote call.
+    envs_per_actor: int = 2
+    # Amount of the simulator resource tag each actor requires (pins actors to simulator nodes).
+    simulator_resource_per_actor: float = 1.0
+    # CPUs reserved per actor.
+    num_cpus_per_actor: float = 1.0
+    # How often Ray restarts a crashed actor (-1: forever); past that the pool raises SimulatorUnavailable.
+    max_restarts: int = 3
+    # Longest wait for one batched step; a slower actor is treated as hung, killed and restarted.
+    step_timeout_s: float = 120.0
+    # Longest wait for an actor to be (re)started and reset (simulator start-up, e.g. CARLA, is slow).
+    restart_timeout_s: float = 300.0
+
+    def validate(self) -> None:
+        """Raise ``ConfigError`` (a ``ValueError``) naming the first bad field."""
+        for name in ("num_actors", "envs_per_actor"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"SimPoolConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("simulator_resource_per_actor", "num_cpus_per_actor"):
+            value = getattr(self, name)
+            if value < 0:
+                raise ConfigError(f"SimPoolConfig.{name} must be >= 0, got {value}")
+            if value > 1 and value != int(value):
+                # Ray only accepts fractional resource requests below 1.
+                raise ConfigError(f"SimPoolConfig.{name} above 1 must be a whole number, got {value}")
+        if self.max_restarts < -1:
+            raise ConfigError(f"SimPoolConfig.max_restarts must be >= -1 (-1 = unlimited), got {self.max_restarts}")
+        for name in ("step_timeout_s", "restart_timeout_s"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"SimPoolConfig.{name} must be > 0, got {getattr(self, name)}")
+
+
+@dataclass
+class _Failure:
+    """An actor's reply that never came: it died, restarted underneath us, or hung."""
+
+    reason: str
+    hung: bool = False
+
+
+class SimulatorPool:
+    """``num_actors`` simulator actors x ``envs_per_actor`` envs, stepped in parallel with crash recovery.
+
+    ``step`` is ``submit_step`` on every actor followed by ``collect``; a learner that double-buffers
+    can call those two directly on halves of the actors. See the module docstring for conventions.
+    """
+
+    def __init__(self, config: SimPoolConfig, env_factory: EnvFactory, simulator_resource: str = "sim"):
+        config.validate()
+        if not simulator_resource or not simulator_resource.strip():
+            raise ConfigError("simulator_resource must be a non-empty resource name")
+        self.config = config
+        self.simulator_resource = simulator_resource
+        resources = {simulator_resource: config.simulator_resource_per_actor}
+        if config.simulator_resource_per_actor == 0:
+            resources = {}  # no pinning requested
+        actor_class = SimulatorActor.options(
+            resources=resources,
+            num_cpus=config.num_cpus_per_actor,
+            max_restarts=config.max_restarts,
+            max_task_retries=0,  # a step must never be silently replayed on a restarted simulator
+        )
+        self._actors = [actor_class.remote(env_factory, list(self.env_range(a))) for a in range(config.num_actors)]
+        self._pending: dict[int, ray.ObjectRef] = {}
+        self._episode_ids = np.full(self.num_envs, -1, dtype=np.int64)  # 0 after the first reset
+        self._roots: list[int | None] = [None] * self.num_envs  # per-env seed from the last reset()
+        self._restarts = [0] * config.num_actors
+        self._was_reset = False
+        self._closed = False
+        try:
+            self._wait_until_started()
+        except BaseException:
+            self.close()
+            raise
+
+    # --- shape -------------------------------------------------------------------------------------
+
+    @property
+    def num_actors(self) -> int:
+        return self.config.num_actors
+
+    @property
+    def envs_per_actor(self) -> int:
+        return self.config.envs_per_actor
+
+    @property
+    def num_envs(self) -> int:
+        return self.config.num_actors * self.config.envs_per_actor
+
+    @property
+    def actors(self) -> list[Any]:
+        """The actor handles (for introspection and tests; step through the pool)."""
+        return list(self._actors)
+
+    @property
+    def restarts(self) -> list[int]:
+        """Crashes / hangs the pool has recovered from, per actor."""
+        return list(self._restarts)
+
+    def env_range(self, actor_index: int) -> range:
+        """Global indices of the envs hosted by ``actor_index``."""
+        k = self.config.envs_per_actor
+        return range(actor_index * k, (actor_index + 1) * k)
+
+    def actor_of(self, env_index: int) -> int:
+        return env_index // self.config.envs_per_actor
+
+    # --- stepping ----------------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None, return_info: bool = False) -> list[Any] | tuple[list[Any], list[dict]]:
+        """Reset all envs (env g gets ``derive_seed(seed, g)``); every env starts a new episode."""
+        self._require_open()
+        if self._pending:
+            raise RuntimeError(f"reset() with steps in flight on actors {sorted(self._pending)}; collect() them first")
+        if seed is not None and seed < 0:
+            raise ValueError(f"seed must be None or >= 0, got {seed}")
+        self._roots = [derive_seed(seed, g) for g in range(self.num_envs)]
+        refs = [actor.reset.remote(self._actor_slice(self._roots, a)) for a, actor in enumerate(self._actors)]
+        obs: list[Any] = []
+        infos: list[dict] = []
+        for a, reply in enumerate(self._gather(refs, self.config.restart_timeout_s)):
+            if isinstance(reply, _Failure):
+                # Nothing was in flight, so nothing is lost: restart and reset with the requested seeds.
+                reply = self._recover(a, self._actor_slice(self._roots, a), reply)
+            for env_obs, info in reply:
+                obs.append(env_obs)
+                infos.append(info)
+        self._episode_ids += 1
+        self._was_reset = True
+        return (obs, infos) if return_info else obs
+
+    def step(self, actions: Sequence[Any], with_expert: bool = False) -> StepBatch:
+        """Step every env once with ``actions`` (flat, actor-major); one remote call per actor."""
+        if len(actions) != self.num_envs:
+            raise ValueError(
+                f"expected {self.num_envs} actions (one per env: {self.num_actors} actors x "
+                f"{self.envs_per_actor} envs), got {len(actions)}"
+            )
+        for a in range(self.num_actors):
+            self.submit_step(a, self._actor_slice(actions, a), with_expert=with_expert)
+        return self.collect(range(self.num_actors))
+
+    def submit_step(self, actor_index: int, actions: Sequence[Any], with_expert: bool = False) -> ray.ObjectRef:
+        """Start one step on one actor without waiting; ``collect`` fetches it."""
+        self._require_open()
+        if not self._was_reset:
+            raise RuntimeError("call reset() before stepping the pool")
+        self._check_actor_index(actor_index)
+        if actor_index in self._pending:
+            raise RuntimeError(f"actor {actor_index} already has a step in flight; collect() it first")
+        if len(actions) != self.envs_per_actor:
+            raise ValueError(
+                f"expected {self.envs_per_actor} actions for actor {actor_index} (one per hosted env), got {len(actions)}"
+            )
+        ref = self._actors[actor_index].step.remote(actions, with_expert)
+        self._pending[actor_index] = ref
+        return ref
+
+    def collect(self, actor_indices: Sequence[int]) -> StepBatch:
+        """Wait for the in-flight steps of ``actor_indices`` and return their rows in that order.
+
+        Crashed or hung actors are restarted and reported as lost episodes; raises
+        ``SimulatorUnavailable`` if one cannot come back (the other replies of this call are dropped).
+        """
+        actor_indices = [int(a) for a in actor_indices]
+        missing = [a for a in actor_indices if a not in self._pending]
+        if missing:
+            raise RuntimeError(f"no step in flight on actors {missing}; submit_step() first")
+        refs = [self._pending.pop(a) for a in actor_indices]
+        replies = self._gather(refs, self.config.step_timeout_s)
+        rows = _Rows()
+        for a, reply in zip(actor_indices, replies):
+            if isinstance(reply, _Failure):
+                self._add_lost_rows(rows, a, reply)
+            else:
+                self._add_step_rows(rows, a, reply)
+        return rows.to_batch()
+
+    # --- other batched calls -----------------------------------------------------------------------
+
+    def expert_actions(self) -> list[Any]:
+        """Expert action for every env's current observation (flat, actor-major).
+
+        Raises ``MissingExpertError`` if the envs have no expert. Crash recovery happens in ``step``
+        only; prefer ``step(..., with_expert=True)``, which also saves this round trip.
+        """
+        return self._call_all("expert_actions", flatten=True)
+
+    def render(self) -> list[np.ndarray]:
+        """One frame per env (flat, actor-major)."""
+        return self._call_all("render", flatten=True)
+
+    def placement(self) -> list[str]:
+        """Ray node id of each actor."""
+        return self._call_all("node_id")
+
+    def pids(self) -> list[int]:
+        """OS process id of each actor."""
+        return self._call_all("pid")
+
+    def timing(self) -> list[dict[str, float]]:
+        """Per-actor cumulative env time (see ``SimulatorHost.timing``)."""
+        return self._call_all("timing")
+
+    def close(self) -> None:
+        """Kill all actors (no restart). Safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        self._pending.clear()
+        for actor in self._actors:
+            try:
+                ray.kill(actor, no_restart=True)
+            except Exception:  # noqa: BLE001 - already dead or Ray already shut down
+                pass
+
+    def __enter__(self) -> SimulatorPool:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    # --- internals ---------------------------------------------------------------------------------
+
+    def _wait_until_started(self) -> None:
+        """Block until every actor runs, so placement problems surface here and not on the first step."""
+        refs = [actor.pid.remote() for actor in self._actors]
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=self.config.restart_timeout_s)
+        ready_set = set(ready)
+        for a, ref in enumerate(refs):
+            if ref not in ready_set:
+                raise SimulatorUnavailable(
+                    a,
+                    f"not started within {self.config.restart_timeout_s}s; it needs "
+                    f"{{{self.simulator_resource!r}: {self.config.simulator_resource_per_actor}}} and "
+                    f"{self.config.num_cpus_per_actor} CPU, the cluster has {ray.cluster_resources()} "
+                    f"of which {ray.available_resources()} are free",
+                )
+            try:
+                ray.get(ref)
+            except RayActorError as error:
+                raise SimulatorUnavailable(a, f"failed to start: {error}") from error
+
+    def _gather(self, refs: list[ray.ObjectRef], timeout_s: float) -> list[Any]:
+        """Fetch all replies; each one is the result or a ``_Failure``. Other errors propagate."""
+        deadline = time.monotonic() + timeout_s
+        try:
+            return ray.get(refs, timeout=timeout_s)  # common case: one call, no per-reply overhead
+        except (GetTimeoutError, RayActorError, EnvsNotReset):
+            pass
+        remaining = max(0.0, deadline - time.monotonic())
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=remaining)
+        ready_set = set(ready)
+        replies: list[Any] = []
+        for ref in refs:
+            if ref not in ready_set:
+                replies.append(_Failure(f"no reply within {timeout_s}s (simulator hung?)", hung=True))
+                continue
+            try:
+                replies.append(ray.get(ref))
+            except EnvsNotReset:
+                replies.append(_Failure("actor was restarted before this call (its envs were never reset)"))
+            except RayActorError as error:
+                replies.append(_Failure(f"actor died: {type(error).__name__}: {str(error).splitlines()[0]}"))
+        return replies
+
+    def _add_step_rows(self, rows: _Rows, actor_index: int, reply: list[tuple]) -> None:
+        for g, (obs, reward, terminated, truncated, info) in zip(self.env_range(actor_index), reply):
+            prev = self._episode_ids[g]
+            if terminated or truncated:
+                self._episode_ids[g] += 1
+            rows.add(g, obs, reward, terminated, truncated, info, False, self._episode_ids[g], prev)
+
+    def _add_lost_rows(self, rows: _Rows, actor_index: int, failure: _Failure) -> None:
+        envs = self.env_range(actor_index)
+        log.warning("simulator actor %d lost its episodes (%s); restarting it", actor_index, failure.reason)
+        # A fresh, deterministic seed per replacement episode, distinct from every autoreset seed.
+        seeds = [derive_seed(self._roots[g], _RECOVERY_STREAM, self._episode_ids[g] + 1) for g in envs]
+        reply = self._recover(actor_index, seeds, failure)
+        for g, (obs, info) in zip(envs, reply):
+            prev = self._episode_ids[g]
+            self._episode_ids[g] += 1
+            rows.add(g, obs, 0.0, False, False, info, True, self._episode_ids[g], prev)
+            rows.lost_episodes.append(LostEpisode(env_index=g, actor_index=actor_index, reason=failure.reason))
+
+    def _recover(self, actor_index: int, seeds: list[int | None], failure: _Failure) -> list[tuple[Any, dict]]:
+        """Wait for Ray to restart the actor, then reset its envs with ``seeds``; return the reset replies."""
+        actor = self._actors[actor_index]
+        self._restarts[actor_index] += 1
+        if failure.hung:
+            ray.kill(actor, no_restart=False)  # Ray restarts it (counts against max_restarts)
+        timeout_s = self.config.restart_timeout_s
+        deadline = time.monotonic() + timeout_s
+        last_error: BaseException | None = None
+        while (remaining := deadline - time.monotonic()) > 0:
+            try:
+                # While Ray restarts the actor, this call queues and runs on the new process.
+                return ray.get(actor.reset.remote(seeds), timeout=remaining)
+            except GetTimeoutError as error:
+                last_error = error
+            except ActorUnavailableError as error:  # restart still in progress
+                last_error = error
+                time.sleep(_RESTART_POLL_S)
+            except ActorDiedError as error:
+                last_error = error
+                if self._is_permanently_dead(actor_index):
+                    raise SimulatorUnavailable(
+                        actor_index,
+                        f"it will not be restarted (max_restarts={self.config.max_restarts} exhausted or its "
+                        f"constructor failed) after: {failure.reason}",
+                    ) from error
+                time.sleep(_RESTART_POLL_S)
+        raise SimulatorUnavailable(
+            actor_index, f"not back within restart_timeout_s={timeout_s}s after: {failure.reason}"
+        ) from last_error
+
+    def _is_permanently_dead(self, actor_index: int) -> bool:
+        state = _gcs_actor_field(self._actors[actor_index]._actor_id.hex(), "State")
+        if state is not None:
+            return state == "DEAD"
+        # No GCS view: fall back to our own count of the restarts Ray granted.
+        limit = self.config.max_restarts
+        return limit != -1 and self._restarts[actor_index] > limit
+
+    def _call_all(self, method: str, flatten: bool = False) -> list[Any]:
+        self._require_open()
+        refs = [getattr(actor, method).remote() for actor in self._actors]
+        try:
+            replies = ray.get(refs, timeout=self.config.step_timeout_s)
+        except GetTimeoutError as error:
+            raise TimeoutError(f"{method}() got no reply from all actors within {self.config.step_timeout_s}s") from error
+        return [item for reply in replies for item in reply] if flatten else replies
+
+    def _actor_slice(self, values: Sequence[Any], actor_index: int) -> Sequence[Any]:
+        envs = self.env_range(actor_index)
+        return values[envs.start : envs.stop]
+
+    def _check_actor_index(self, actor_index: int) -> None:
+        if not 0 <= actor_index < self.num_actors:
+            raise IndexError(f"actor_index must be in [0, {self.num_actors}), got {actor_index}")
+
+    def _require_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("the simulator pool is closed")
+
+
+class _Rows:
+    """Accumulates per-env rows of a ``StepBatch``."""
+
+    def __init__(self) -> None:
+        self.columns: dict[str, list] = {
+            name: []
+            for name in (
+                "env_indices", "obs", "rewards", "terminated", "truncated",
+                "infos", "lost", "episode_ids", "prev_episode_ids",
+            )
+        }
+        self.lost_episodes: list[LostEpisode] = []
+
+    def add(self, env_index, obs, reward, terminated, truncated, info, lost, episode_id, prev_episode_id) -> None:
+        values = (env_index, obs, reward, terminated, truncated, info, lost, episode_id, prev_episode_id)
+        for column, value in zip(self.columns.values(), values):
+            column.append(value)
+
+    def to_batch(self) -> StepBatch:
+        c = self.columns
+        episode_ids = np.asarray(c["episode_ids"], dtype=np.int64)
+        prev_episode_ids = np.asarray(c["prev_episode_ids"], dtype=np.int64)
+        return StepBatch(
+            env_indices=np.asarray(c["env_indices"], dtype=np.int64),
+            obs=c["obs"],
+            rewards=np.asarray(c["rewards"], dtype=np.float64),
+            terminated=np.asarray(c["terminated"], dtype=bool),
+            truncated=np.asarray(c["truncated"], dtype=bool),
+            infos=c["infos"],
+            lost=np.asarray(c["lost"], dtype=bool),
+            new_episode=episode_ids != prev_episode_ids,
+            episode_ids=episode_ids,
+            prev_episode_ids=prev_episode_ids,
+            lost_episodes=self.lost_episodes,
+        )
