@@ -22,7 +22,7 @@ class ConfigError(ValueError):
     """A config file or override does not match its schema (unknown key, wrong type, bad value)."""
 
 
-def _describe(error: OmegaConfBaseException) -> str:
+def describe_config_error(error: OmegaConfBaseException) -> str:
     key = getattr(error, "full_key", None) or getattr(error, "key", None)
     message = str(error).splitlines()[0]
     return f"config key '{key}': {message}" if key else message
@@ -48,7 +48,7 @@ def load_config(schema: type[T], path: str | Path | None = None, overrides: Sequ
             merged = OmegaConf.merge(merged, OmegaConf.from_dotlist(list(overrides)))
         instance = OmegaConf.to_object(merged)
     except OmegaConfBaseException as error:
-        raise ConfigError(_describe(error)) from None
+        raise ConfigError(describe_config_error(error)) from None
     validate = getattr(instance, "validate", None)
     if callable(validate):
         validate()

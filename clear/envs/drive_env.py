@@ -22,7 +22,9 @@ from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 from omegaconf import OmegaConf
 
-from clear.config import ConfigError
+from omegaconf.errors import OmegaConfBaseException
+
+from clear.config import ConfigError, describe_config_error
 from clear.envs.camera import EGO_COLOR, WAYPOINT_COLORS, BevCamera
 from clear.envs.controller import (
     ControllerConfig,
@@ -95,8 +97,8 @@ def make_env_config(config: DriveEnvConfig | dict | None = None, **overrides: An
             base = OmegaConf.merge(base, config)
         if overrides:
             base = OmegaConf.merge(base, overrides)
-    except Exception as error:  # OmegaConf's errors name the key; re-raise as ours
-        raise ConfigError(str(error).splitlines()[0]) from None
+    except OmegaConfBaseException as error:
+        raise ConfigError(describe_config_error(error)) from None
     cfg: DriveEnvConfig = OmegaConf.to_object(base)  # type: ignore[assignment]
     cfg.validate()
     return cfg

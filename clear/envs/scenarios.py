@@ -165,6 +165,7 @@ class TrafficManager:
         self.next_crossing_time = 0.0
         self.next_ramp_time: dict[int, float] = {k: 0.0 for k in self.spec.on_ramps}
         self.time = 0.0
+        self.density = self.spec.traffic_density * settings.density_scale  # vehicles / km / lane
 
     # -- helpers ----------------------------------------------------------------------------------
     def _main_lane_at(self, x: float) -> tuple[str, str] | None:
@@ -207,20 +208,24 @@ class TrafficManager:
     def populate(self) -> None:
         """Initial traffic in the whole window; keeps a clear zone around the ego's start."""
         ego_x = self.ego.position[0]
+        spacing = 1000.0 / max(self.density, 1e-6)
         x = ego_x - self.settings.window_behind
-        while x < ego_x + self.settings.window_ahead:
-            self._spawn_background_at(x, clear_of_ego=True)
-            x += 1000.0 / max(self.spec.traffic_density * self.settings.density_scale, 1e-6)
+        while self.density > 0 and x < ego_x + self.settings.window_ahead:
+            edge = self._main_lane_at(x)
+            for lane_id in range(len(self.road.network.graph[edge[0]][edge[1]]) if edge else 0):
+                jitter = float(self.rng.uniform(-0.3, 0.3)) * spacing
+                self._spawn_background_at(x + jitter, clear_of_ego=True, lane_id=lane_id)
+            x += spacing
         self.update(0.0)
 
-    def _spawn_background_at(self, x: float, clear_of_ego: bool) -> None:
-        if self.spec.traffic_density <= 0 or len(self.road.vehicles) > self.settings.max_vehicles:
+    def _spawn_background_at(self, x: float, clear_of_ego: bool, lane_id: int | None = None) -> None:
+        if self.density <= 0 or len(self.road.vehicles) > self.settings.max_vehicles:
             return
         edge = self._main_lane_at(x)
         if edge is None:
             return
         lanes = self.road.network.graph[edge[0]][edge[1]]
-        lane_id = int(self.rng.integers(0, len(lanes)))
+        lane_id = int(self.rng.integers(0, len(lanes))) if lane_id is None else min(lane_id, len(lanes) - 1)
         lane_index = (edge[0], edge[1], lane_id)
         lane = lanes[lane_id]
         s = x - lane.start[0] + float(self.rng.uniform(-5, 5))
@@ -254,7 +259,9 @@ class TrafficManager:
         self.road.vehicles[:] = kept
         # Refill: one spawn attempt per step at each window edge keeps the density steady.
         if dt > 0:
-            rate = self.spec.traffic_density * self.settings.density_scale / 1000.0
+            edge = self._main_lane_at(ego_x)
+            lanes = len(self.road.network.graph[edge[0]][edge[1]]) if edge else 1
+            rate = self.density * lanes / 1000.0  # vehicles per metre of road
             ego_speed = max(self.ego.speed, 1.0)
             if self.rng.random() < min(1.0, rate * ego_speed * dt * 4):
                 self._spawn_background_at(hi - float(self.rng.uniform(0, 30)), clear_of_ego=True)

@@ -1,0 +1,53 @@
+"""Episode recording: camera frames with the planned waypoints drawn on them, written as GIF or MP4."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Callable, Sequence
+
+import imageio.v3 as iio
+import numpy as np
+
+VIDEO_SUFFIXES = (".gif", ".mp4")
+
+
+def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: int) -> Path:
+    """Write frames atomically (temp file + rename): an interrupted write leaves no partial video."""
+    path = Path(path)
+    if path.suffix not in VIDEO_SUFFIXES:
+        raise ValueError(f"recording path {path} must end in one of {VIDEO_SUFFIXES}")
+    if not frames:
+        raise ValueError("no frames to write")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent, prefix=f".{path.stem}.")
+    os.close(fd)
+    try:
+        if path.suffix == ".gif":
+            iio.imwrite(tmp, np.stack(frames), duration=1000 / fps, loop=0)
+        else:  # needs imageio-ffmpeg, installed with the ``video`` extra
+            iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def record_episode(env, policy: Callable[[dict], np.ndarray], path: str | Path, seed: int | None = None,
+                   max_steps: int = 10_000) -> dict:
+    """Run one episode with ``policy(obs) -> action``, render every step, write the video.
+
+    ``env`` must be a DriveEnv built with ``render_mode="rgb_array"``; the executed waypoint command is
+    drawn on each frame. Returns the episode metrics.
+    """
+    obs, info = env.reset(seed=seed)
+    frames = [env.render()]
+    for _ in range(max_steps):
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        frames.append(env.render())
+        if terminated or truncated:
+            break
+    write_video(frames, path, fps=env.metadata["render_fps"])
+    return info.get("episode_metrics", {})

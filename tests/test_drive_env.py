@@ -1,0 +1,110 @@
+"""The driving env as gymnasium sees it: API conformance, determinism, spaces, bad input."""
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import clear.envs  # noqa: F401  (registers clear/Drive-v0)
+from clear.config import ConfigError
+from clear.envs import COMMANDS, make_env
+
+
+@pytest.mark.parametrize("suite", ["train", "longest6", "bench2drive"])
+@pytest.mark.parametrize("action_space", ["waypoint", "control"])
+def test_gymnasium_env_checker_passes(suite, action_space):
+    env = gymnasium.make("clear/Drive-v0", suite=suite, action_space=action_space, render_mode="rgb_array")
+    check_env(env.unwrapped, skip_render_check=False)
+
+
+def _expert_rollout(seed: int, steps: int = 60):
+    env = make_env(suite="longest6", route_id=3)
+    obs, _ = env.reset(seed=seed)
+    observations, rewards = [obs], []
+    info = {}
+    for _ in range(steps):
+        obs, reward, terminated, truncated, info = env.step(env.expert_action())
+        observations.append(obs)
+        rewards.append(reward)
+        if terminated or truncated:
+            break
+    return observations, rewards, info
+
+
+def test_same_seed_gives_identical_observations_and_metrics():
+    obs_a, rew_a, info_a = _expert_rollout(seed=7)
+    obs_b, rew_b, info_b = _expert_rollout(seed=7)
+    assert len(obs_a) == len(obs_b)
+    for a, b in zip(obs_a, obs_b):
+        assert np.array_equal(a["image"], b["image"])
+        assert np.array_equal(a["target_points"], b["target_points"])
+        assert a["prompt"] == b["prompt"]
+    assert rew_a == rew_b
+    assert info_a["route_completion"] == info_b["route_completion"]
+
+
+def test_different_seeds_differ():
+    obs_a, _, _ = _expert_rollout(seed=1, steps=20)
+    obs_b, _, _ = _expert_rollout(seed=2, steps=20)
+    assert any(not np.array_equal(a["image"], b["image"]) for a, b in zip(obs_a, obs_b))
+
+
+def test_observation_contents():
+    env = make_env(suite="bench2drive", route_id=0, image_width=96, image_height=48)  # merging: on-ramp start
+    obs, info = env.reset(seed=0)
+    assert obs["image"].shape == (48, 96, 3) and obs["image"].dtype == np.uint8
+    assert obs["image"].std() > 0  # something is drawn
+    assert obs["speed"][0] == pytest.approx(env.ego.speed)
+    assert COMMANDS[obs["command"]] == "change left"  # on an on-ramp the route says merge left
+    assert "Current speed" in obs["prompt"] and "change left" in obs["prompt"]
+    ahead = obs["target_points"]
+    assert ahead.shape == (2, 2) and np.all(ahead[:, 0] > 0)  # route targets lie ahead of the ego
+    assert info["suite"] == "bench2drive" and info["ability"] == "merging"
+
+
+def test_every_episode_ends_with_metrics_in_info():
+    env = make_env(suite="bench2drive", route_id=20, action_space="control")
+    env.reset(seed=0)
+    for _ in range(2000):
+        _, _, terminated, truncated, info = env.step(np.array([0.0, 1.0]))  # full throttle, straight
+        if terminated or truncated:
+            break
+    metrics = info["episode_metrics"]
+    for key in ("route_completion", "driving_score", "success", "infractions", "efficiency", "comfort", "distance"):
+        assert key in metrics
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.array([0.0, 0.0]))
+
+
+def test_unknown_suite_is_rejected_with_its_name():
+    with pytest.raises(ConfigError, match="suite.*'nowhere'"):
+        make_env(suite="nowhere")
+
+
+def test_route_id_out_of_range_is_rejected():
+    with pytest.raises(ConfigError, match="route_id.*out of range"):
+        make_env(suite="bench2drive", route_id=50)
+    env = make_env(suite="bench2drive")
+    with pytest.raises(ValueError, match="out of range"):
+        env.reset(options={"route_id": -1})
+
+
+def test_unknown_config_key_is_rejected_with_its_name():
+    with pytest.raises(ConfigError, match="speed_limt"):
+        make_env(speed_limt=3)
+    with pytest.raises(ConfigError, match="image_width"):
+        make_env(image_width="wide")
+
+
+@pytest.mark.parametrize("bad", [np.zeros(3), np.zeros((5, 1)), np.array([0, 0, 0, 0, np.nan]),
+                                 np.array([0, 0, np.inf, 0, 10])])
+def test_malformed_waypoint_action_is_rejected(bad):
+    env = make_env(suite="bench2drive", route_id=20)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(bad)
+
+
+def test_step_before_reset_is_rejected():
+    with pytest.raises(RuntimeError, match="reset"):
+        make_env().step(np.zeros(5))
