@@ -4,6 +4,8 @@
 action_space=...)`` builds it with ``DriveEnvConfig`` keyword overrides.
 """
 
+from dataclasses import dataclass
+
 import gymnasium
 
 from clear.envs.drive_env import COMMANDS, DriveEnv, DriveEnvConfig, make_env_config
@@ -19,4 +21,14 @@ def make_env(config: DriveEnvConfig | dict | None = None, **overrides) -> DriveE
     return DriveEnv(config, **overrides)
 
 
-__all__ = ["COMMANDS", "DriveEnv", "DriveEnvConfig", "ENV_ID", "make_env", "make_env_config"]
+@dataclass(frozen=True)
+class DriveEnvFactory:
+    """Picklable ``index -> env`` builder for simulator actors (the pool seeds each env by index)."""
+
+    config: DriveEnvConfig
+
+    def __call__(self, index: int) -> DriveEnv:
+        return DriveEnv(self.config)
+
+
+__all__ = ["COMMANDS", "DriveEnv", "DriveEnvConfig", "DriveEnvFactory", "ENV_ID", "make_env", "make_env_config"]

@@ -182,6 +182,7 @@ class DriveEnv(gym.Env):
         self.step_frames.append(0)
         self.last_command: np.ndarray | None = None
         self.done = False
+        self._expert = None  # the expert keeps per-episode state (lane change, crossing commitment)
         obs = self._observation()
         return obs, self._info()
 
@@ -398,7 +399,7 @@ class DriveEnv(gym.Env):
         """The privileged expert's action for the current state, in this env's action space."""
         from clear.envs.expert import PrivilegedExpert
 
-        if self._expert is None or self._expert.env is not self:
+        if self._expert is None:
             self._expert = PrivilegedExpert(self)
         return self._expert.act()
 

@@ -36,13 +36,13 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: int) -> Pat
 
 
 def record_episode(env, policy: Callable[[dict], np.ndarray], path: str | Path, seed: int | None = None,
-                   max_steps: int = 10_000) -> dict:
+                   max_steps: int = 10_000, route_id: int | None = None) -> dict:
     """Run one episode with ``policy(obs) -> action``, render every step, write the video.
 
     ``env`` must be a DriveEnv built with ``render_mode="rgb_array"``; the executed waypoint command is
     drawn on each frame. Returns the episode metrics.
     """
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed, options=None if route_id is None else {"route_id": route_id})
     frames = [env.render()]
     for _ in range(max_steps):
         obs, _, terminated, truncated, info = env.step(policy(obs))

@@ -14,11 +14,10 @@ training.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-KMH = 1 / 3.6
 
 ABILITIES = ("merging", "overtaking", "emergency_brake", "give_way", "traffic_sign")
 SUITES = ("longest6", "bench2drive", "train")
@@ -67,9 +66,9 @@ class RouteSpec:
     @property
     def length(self) -> float:
         """Route length [m] from the ego's start to the route's end point."""
-        return float(sum(s.length for s in self.segments)) + (RAMP_LENGTH if self.start_on_ramp else 0) + (
-            EXIT_LENGTH - 10.0 if self.exit_at_end else 0.0
-        )
+        ramp = RAMP_LENGTH if self.start_on_ramp else 0.0
+        exit_ramp = EXIT_LENGTH - 10.0 if self.exit_at_end else 0.0  # ends 10 m before the ramp's end
+        return float(sum(s.length for s in self.segments)) + ramp + exit_ramp
 
     @property
     def time_limit(self) -> float:
@@ -80,10 +79,6 @@ class RouteSpec:
 
 RAMP_LENGTH = 100.0  # on-ramp length before it joins the main road [m]
 EXIT_LENGTH = 100.0  # exit ramp length [m]
-
-
-def _two_lane_urban(rng: np.random.Generator, length: float, limit: float) -> tuple[Segment, ...]:
-    return (Segment(length=length, lanes=2, speed_limit=limit),)
 
 
 def _merging(rng: np.random.Generator) -> dict:
@@ -247,6 +242,4 @@ __all__ = [
     "suite_route_ids",
     "RAMP_LENGTH",
     "EXIT_LENGTH",
-    "KMH",
-    "field",
 ]

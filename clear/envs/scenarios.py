@@ -36,6 +36,12 @@ class NpcVehicle(IDMVehicle):
         super().__init__(road, np.array(position, dtype=float), heading, speed,
                          target_speed=target_speed, enable_lane_change=enable_lane_change)
 
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        # highway-env lets a braking vehicle's speed go negative (it reverses); traffic stops instead.
+        if self.speed < 0:
+            self.speed = 0.0
+
     def on_state_update(self) -> None:
         candidates = self.geometry.lanes_near(self.lane_index) if getattr(self, "lane_index", None) else None
         if candidates is None:

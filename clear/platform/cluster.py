@@ -80,7 +80,10 @@ def connect(config: ClusterConfig | None = None) -> None:
         log.info("Ray already initialised; keeping the existing connection")
         return
     if config.address is None:
+        # address="local" always starts a new embedded instance; without it ray.init() silently
+        # joins whatever cluster was started last on this machine (or RAY_ADDRESS).
         ray.init(
+            address="local",
             num_cpus=config.num_cpus,
             resources=dict(config.local_resources),
             include_dashboard=config.include_dashboard,

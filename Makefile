@@ -1,0 +1,31 @@
+# Two commands for a fresh machine (see README):
+#   make run   -> set up .venv and run the main job on the embedded local default
+#   make test  -> set up .venv and run the test suite
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+# CPU torch first, pinned, so no multi-GB CUDA build is pulled in as a dependency.
+TORCH_SPEC ?= torch==2.13.0
+
+.PHONY: install run test bench clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet "$(TORCH_SPEC)"
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $@
+
+install: $(VENV)/.installed
+
+run: install
+	SDL_VIDEODRIVER=dummy $(PY) pipelines/sim_demo.py $(ARGS)
+
+test: install
+	SDL_VIDEODRIVER=dummy $(PY) -m pytest -q $(ARGS)
+
+bench: install
+	$(PY) benchmarks/sim_throughput.py
+
+clean:
+	rm -rf $(VENV) runs mlflow.db

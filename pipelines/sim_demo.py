@@ -1,0 +1,102 @@
+"""Simulator demo (the main job until the full pipeline exists).
+
+The privileged expert drives routes of a suite through the simulator pool (Ray actors placed by the
+simulator resource tag), the episode metrics are aggregated like an evaluation table, and one episode
+is recorded as a GIF with the executed waypoints drawn on it.
+
+    python pipelines/sim_demo.py [--config pipelines/configs/sim_demo.yaml] [key=value ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from clear.atomic import write_json_atomic
+from clear.config import load_config, to_dict
+from clear.envs import DriveEnv, DriveEnvConfig, DriveEnvFactory, make_env_config
+from clear.envs.recording import record_episode
+from clear.envs.suite_eval import aggregate
+from clear.platform import ClusterConfig, SimPoolConfig, SimulatorPool, connect, shutdown
+
+DEFAULT_CONFIG = Path(__file__).parent / "configs" / "sim_demo.yaml"
+
+
+@dataclass
+class SimDemoConfig:
+    """What the demo runs."""
+
+    episodes: int = 10  # finished episodes to collect through the pool
+    output_dir: str = "runs/sim_demo"  # summary.json and episode.gif go here
+    record_route_id: int = 0  # route of the suite to record as a GIF (in-process)
+    seed: int = 0
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    pool: SimPoolConfig = field(default_factory=SimPoolConfig)
+    env: DriveEnvConfig = field(default_factory=DriveEnvConfig)
+
+    def validate(self) -> None:
+        if self.episodes < 1:
+            raise ValueError("config key 'episodes': must be >= 1")
+        self.cluster.validate()
+        self.pool.validate()
+        self.env = make_env_config(self.env)  # validates suite, route id, action space
+
+
+def drive_expert_through_pool(pool: SimulatorPool, episodes: int, seed: int) -> list[dict]:
+    """Step every env with the expert's actions (computed in the actors) until ``episodes`` end."""
+    pool.reset(seed=seed)
+    actions = pool.expert_actions()
+    finished: list[dict] = []
+    while len(finished) < episodes:
+        batch = pool.step(actions, with_expert=True)
+        for row, info in enumerate(batch.infos):
+            if (batch.terminated[row] or batch.truncated[row]) and "final_info" in info:
+                final = info["final_info"]
+                metrics = dict(final["episode_metrics"])
+                metrics.update(route_id=final["route_id"], ability=final["ability"])
+                finished.append(metrics)
+        actions = [info["expert_action"] for info in batch.infos]
+    return finished[:episodes]
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG))
+    parser.add_argument("overrides", nargs="*", help="key=value config overrides")
+    args = parser.parse_args(argv)
+    config = load_config(SimDemoConfig, args.config, args.overrides)  # fails before any work
+
+    output = Path(config.output_dir)
+    connect(config.cluster)
+    started = time.perf_counter()
+    try:
+        with SimulatorPool(config.pool, DriveEnvFactory(config.env), config.cluster.simulator_resource) as pool:
+            results = drive_expert_through_pool(pool, config.episodes, config.seed)
+            placement = pool.placement()
+    finally:
+        shutdown()
+    elapsed = time.perf_counter() - started
+
+    recorder = DriveEnv(config.env, render_mode="rgb_array")
+    recorded = record_episode(recorder, lambda obs: recorder.expert_action(), output / "episode.gif",
+                              seed=config.seed, route_id=config.record_route_id)
+    summary = {
+        "suite": config.env.suite,
+        "episodes": len(results),
+        "wall_s": elapsed,
+        "simulator_nodes": sorted(set(placement)),
+        "expert": aggregate(results),
+        "recording": {"path": str(output / "episode.gif"), "metrics": recorded},
+        "config": to_dict(config),
+    }
+    write_json_atomic(output / "summary.json", summary)
+    print(json.dumps({k: summary[k] for k in ("suite", "episodes", "wall_s", "expert", "recording")}, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    sys.exit(0 if main() else 1)
