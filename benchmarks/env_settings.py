@@ -4,7 +4,7 @@ Prints one JSON object. Each variant changes one setting of the default training
 ``train``) and reports steps/s of ``env.step`` alone (the expert's planning time excluded) and the mean
 number of simulated vehicles, so the default's choices can be read against their cost.
 
-    python benchmarks/env_settings.py [--steps 1500]
+    python benchmarks/env_settings.py [--rounds 8] [--chunk 150]
 """
 
 from __future__ import annotations
@@ -13,49 +13,78 @@ import argparse
 import json
 import os
 import platform
+import statistics
 import time
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 from clear.envs import DriveEnv, make_env_config  # noqa: E402
 
+DEFAULT = "default (10 Hz sim, 5 Hz policy, 128x64 camera)"
 VARIANTS = {
-    "default (10 Hz sim, 5 Hz policy, 128x64 camera)": {},
+    DEFAULT: {},
     "sim 15 Hz (3 frames/step)": {"simulation_frequency": 15},
     "sim 20 Hz (4 frames/step)": {"simulation_frequency": 20},
     "camera 256x128": {"image_width": 256, "image_height": 128, "pixels_per_metre": 4.0},
     "camera 64x32": {"image_width": 64, "image_height": 32, "pixels_per_metre": 1.0},
     "traffic x0.5": {"traffic_density_scale": 0.5},
     "traffic x2 (max 48 vehicles)": {"traffic_density_scale": 2.0, "max_vehicles": 48},
+    "no traffic": {"traffic_density_scale": 0.0},
     "traffic window +-250 m (max 48)": {"traffic_window_ahead": 250.0, "traffic_window_behind": 250.0, "max_vehicles": 48},
 }
 
 
-def measure(overrides: dict, steps: int, seed: int = 0) -> dict:
-    env = DriveEnv(make_env_config(suite="train", **overrides))
-    env.reset(seed=seed)
-    stepping, vehicles, done_steps, episodes = 0.0, 0, 0, 0
-    while done_steps < steps:
-        action = env.expert_action()
-        started = time.perf_counter()
-        _, _, terminated, truncated, _ = env.step(action)
-        stepping += time.perf_counter() - started
-        vehicles += len(env.road.vehicles)
-        done_steps += 1
-        if terminated or truncated:
-            episodes += 1
-            env.reset(seed=seed + episodes)
-    return {"steps_per_s": done_steps / stepping, "mean_vehicles": vehicles / done_steps, "steps": done_steps,
-            "episodes": episodes}
+class Runner:
+    """One env under one setting variant, stepped in chunks so variants can be interleaved."""
+
+    def __init__(self, overrides: dict, seed: int = 0):
+        self.env = DriveEnv(make_env_config(suite="train", **overrides))
+        self.seed, self.episodes = seed, 0
+        self.env.reset(seed=seed)
+        self.rates: list[float] = []
+        self.vehicles = 0
+        self.steps = 0
+
+    def chunk(self, steps: int) -> None:
+        stepping = 0.0
+        for _ in range(steps):
+            action = self.env.expert_action()
+            started = time.perf_counter()
+            _, _, terminated, truncated, _ = self.env.step(action)
+            stepping += time.perf_counter() - started
+            self.vehicles += len(self.env.road.vehicles)
+            self.steps += 1
+            if terminated or truncated:
+                self.episodes += 1
+                self.env.reset(seed=self.seed + self.episodes)
+        self.rates.append(steps / stepping)
+
+    def result(self) -> dict:
+        return {"steps_per_s_median": statistics.median(self.rates), "steps_per_s_min": min(self.rates),
+                "steps_per_s_max": max(self.rates), "mean_vehicles": self.vehicles / self.steps,
+                "steps": self.steps, "episodes": self.episodes}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--rounds", type=int, default=8)
+    parser.add_argument("--chunk", type=int, default=150, help="steps per variant per round")
     args = parser.parse_args()
-    results = {name: measure(overrides, args.steps) for name, overrides in VARIANTS.items()}
+    runners = {name: Runner(overrides) for name, overrides in VARIANTS.items()}
+    # Round-robin chunks: this machine's speed drifts by tens of percent over seconds, so variants
+    # measured one after another would compare drift, not settings.
+    for _ in range(args.rounds):
+        for runner in runners.values():
+            runner.chunk(args.chunk)
+    default = runners[DEFAULT].result()["steps_per_s_median"]
+    results = {}
+    for name, runner in runners.items():
+        row = runner.result()
+        row["relative_to_default"] = row["steps_per_s_median"] / default
+        results[name] = row
     print(json.dumps({"benchmark": "env_settings", "suite": "train", "python": platform.python_version(),
-                      "cpu_count": os.cpu_count(), "variants": results}, indent=2))
+                      "cpu_count": os.cpu_count(), "rounds": args.rounds, "chunk_steps": args.chunk,
+                      "variants": results}, indent=2))
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     try:
         with os.fdopen(fd, "w") as handle:
             handle.write(text)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; datasets and artifacts are shared
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

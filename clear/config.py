@@ -57,7 +57,7 @@ def load_config(schema: type[T], path: str | Path | None = None, overrides: Sequ
 
 def to_dict(config: Any) -> dict[str, Any]:
     """A plain nested dict of a config dataclass (for logging, hashing and pickling)."""
-    return dataclasses.asdict(config)
+    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
 
 
 def config_hash(config: Any) -> str:

@@ -71,14 +71,15 @@ def main(argv: list[str] | None = None) -> dict:
     config = load_config(SimDemoConfig, args.config, args.overrides)  # fails before any work
 
     output = Path(config.output_dir)
-    connect(config.cluster)
+    owns_ray = connect(config.cluster)
     started = time.perf_counter()
     try:
         with SimulatorPool(config.pool, DriveEnvFactory(config.env), config.cluster.simulator_resource) as pool:
             results = drive_expert_through_pool(pool, config.episodes, config.seed)
             placement = pool.placement()
     finally:
-        shutdown()
+        if owns_ray:
+            shutdown()
     elapsed = time.perf_counter() - started
 
     recorder = DriveEnv(config.env, render_mode="rgb_array")

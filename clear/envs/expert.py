@@ -267,6 +267,12 @@ class PrivilegedExpert:
         # Longitudinal: IDM behind the corridor lead, then the lane-end and give-way constraints.
         gap, lead_speed = self._corridor_lead(path_ego)
         accel = idm_acceleration(ego.speed, desired, gap, lead_speed)
+        if self.reason == "follow":  # name the longitudinal reason when no lateral one applies
+            limit = env.geometry.speed_limit_at(env.progress)
+            if gap is not None and accel < -1.0:
+                self.reason = "brake for lead"
+            elif desired < 0.9 * limit:
+                self.reason = "slow for limit"
         for limit in (self._lane_end_acceleration(target), self._give_way_acceleration()):
             if limit is not None:  # each constraint is an upper bound on the acceleration
                 accel = min(accel, limit)

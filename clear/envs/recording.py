@@ -28,6 +28,7 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: int) -> Pat
             iio.imwrite(tmp, np.stack(frames), duration=1000 / fps, loop=0)
         else:  # needs imageio-ffmpeg, installed with the ``video`` extra
             iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264")
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; datasets and artifacts are shared
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

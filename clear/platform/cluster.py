@@ -68,17 +68,18 @@ class ClusterConfig:
                     )
 
 
-def connect(config: ClusterConfig | None = None) -> None:
+def connect(config: ClusterConfig | None = None) -> bool:
     """Initialise Ray for this process according to ``config`` (idempotent).
 
     If Ray is already initialised (a test fixture, a notebook, or a caller that connected first), the
-    existing connection is kept as is: re-initialising would detach actors created so far.
+    existing connection is kept as is: re-initialising would detach actors created so far. Returns
+    whether this call connected, so the caller shuts down only what it started.
     """
     config = config if config is not None else ClusterConfig()
     config.validate()
     if ray.is_initialized():
         log.info("Ray already initialised; keeping the existing connection")
-        return
+        return False
     if config.address is None:
         # address="local" always starts a new embedded instance; without it ray.init() silently
         # joins whatever cluster was started last on this machine (or RAY_ADDRESS).
@@ -93,6 +94,7 @@ def connect(config: ClusterConfig | None = None) -> None:
     else:
         ray.init(address=config.address, namespace=config.namespace)
     log.info("Ray connected; cluster resources: %s", ray.cluster_resources())
+    return True
 
 
 def shutdown() -> None:
