@@ -23,11 +23,14 @@ import ray
 from clear.config import ConfigError, config_hash, load_config, to_dict
 from clear.data.shards import MANIFEST, read_manifest, write_manifest, write_shard
 from clear.envs import DriveEnv, DriveEnvConfig, make_env_config
+from clear.envs.controller import world_to_ego
 from clear.envs.labels import LabelConfig, episode_labels
 from clear.envs.language import commentary, random_vqa
 from clear.platform import ClusterConfig, connect, shutdown
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "prep.yaml"
+OPEN_LOOP_HORIZONS_S = (1.0, 2.0, 3.0)  # L2 and collision are reported at these horizons
+MAX_LOGGED_VEHICLES = 8
 
 
 @dataclass
@@ -71,28 +74,67 @@ def drive_route(env: DriveEnv, route_id: int, config: PrepConfig) -> list[dict]:
     rng = np.random.default_rng([config.seed, route_id])
     obs, _ = env.reset(seed=config.seed * 100_003 + route_id, options={"route_id": route_id})
     pending = []  # (step index, observation, language) — labels need the future, so they come last
+    tracks = VehicleTracks()
     for step in range(config.max_steps_per_route):
         action = env.expert_action()
+        tracks.record(env)
         if step % config.sample_every == 0:
             question, answer = random_vqa(env, rng)
             pending.append((step, obs, commentary(env._expert.reason), question, answer))
         obs, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             break
+    tracks.record(env)
     labels = episode_labels(env.trajectory, env.step_frames, config.labels)
+    horizons = [int(round(h * env.config.policy_frequency)) for h in OPEN_LOOP_HORIZONS_S]
     rows = []
     for step, o, comment, question, answer in pending:
         path, speed = labels[step]
+        pose = env.trajectory[env.step_frames[step]]
+        others = tracks.future_positions(step, horizons, np.array(pose[1:3]), pose[3])
         rows.append({
             "image": o["image"].tobytes(), "speed": float(o["speed"][0]),
             "target_points": o["target_points"].ravel().tolist(), "command": int(o["command"]),
             "speed_limit": float(o["speed_limit"][0]), "prompt": o["prompt"],
             "path": path.astype(np.float32).ravel().tolist(),
             "speed_waypoints": speed.astype(np.float32).ravel().tolist(),
+            "vehicles_future": others.astype(np.float32).ravel().tolist(),
             "commentary": comment, "question": question, "answer": answer,
             "route_id": route_id, "step": step,
         })
     return rows
+
+
+class VehicleTracks:
+    """World positions of the other vehicles at every policy step, for the open-loop collision metric."""
+
+    def __init__(self, max_vehicles: int = MAX_LOGGED_VEHICLES, radius: float = 50.0):
+        self.steps: list[dict[int, np.ndarray]] = []
+        self.max_vehicles, self.radius = max_vehicles, radius
+        self._next_id = 0
+
+    def _id(self, vehicle) -> int:
+        # Stable ids tagged on the vehicle: Python's id() is reused once traffic is recycled.
+        if not hasattr(vehicle, "_clear_track_id"):
+            vehicle._clear_track_id = self._next_id
+            self._next_id += 1
+        return vehicle._clear_track_id
+
+    def record(self, env) -> None:
+        self.steps.append({self._id(v): v.position.copy() for v in env.road.vehicles if v is not env.ego})
+
+    def future_positions(self, step: int, horizons: list[int], position: np.ndarray, heading: float) -> np.ndarray:
+        """(V, H, 2) ego-frame positions at step + h of the vehicles near the ego at ``step``."""
+        now = self.steps[step]
+        near = sorted(now, key=lambda i: np.linalg.norm(now[i] - position))
+        near = [i for i in near if np.linalg.norm(now[i] - position) < self.radius][: self.max_vehicles]
+        out = np.full((self.max_vehicles, len(horizons), 2), np.nan)
+        for row, vid in enumerate(near):
+            for col, h in enumerate(horizons):
+                later = self.steps[step + h] if step + h < len(self.steps) else {}
+                if vid in later:
+                    out[row, col] = world_to_ego(later[vid], position, heading)
+        return out
 
 
 @ray.remote
@@ -157,6 +199,7 @@ class PrepRecipe:
             "created_unix": time.time(),
             "image_shape": [self.config.env.image_height, self.config.env.image_width, 3],
             "labels": to_dict(self.config.labels),
+            "open_loop_horizons_s": list(OPEN_LOOP_HORIZONS_S),
             "splits": {s: {"route_ids": ids, "samples": sum(e["rows"] for e in shards if e["split"] == s)}
                        for s, ids in splits.items()},
             "shards": shards,

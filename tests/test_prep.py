@@ -48,6 +48,8 @@ def test_samples_carry_images_labels_and_language(dataset):
     assert np.all(np.diff(s.path[:, 0]) > 0)  # forward along the driven path
     assert s.commentary and s.question.endswith("?") and s.answer
     assert "Current speed" in s.prompt
+    assert s.vehicles_future.shape == (8, 3, 2)
+    assert np.isfinite(s.vehicles_future).any()  # traffic around the ego was logged
 
 
 def test_rerun_with_the_same_config_reuses_and_another_config_is_refused(dataset, tmp_path):

@@ -34,6 +34,8 @@ SCHEMA = pa.schema([
     ("prompt", pa.string()),
     ("path", pa.list_(pa.float32())),  # flattened (N_p, 2) path waypoints, ego frame
     ("speed_waypoints", pa.list_(pa.float32())),  # flattened (N_w, 2) temporal waypoints, ego frame
+    ("vehicles_future", pa.list_(pa.float32())),  # flattened (V, H, 2): nearby vehicles at the
+    # open-loop horizons (1, 2, 3 s) in the ego frame, NaN where absent; for the collision metric
     ("commentary", pa.string()),
     ("question", pa.string()),
     ("answer", pa.string()),
@@ -119,6 +121,7 @@ class Sample:
     prompt: str
     path: np.ndarray
     speed_waypoints: np.ndarray
+    vehicles_future: np.ndarray  # (V, H, 2)
     commentary: str
     question: str
     answer: str
@@ -150,6 +153,8 @@ def iter_samples(root: str | Path, split: str, manifest: dict[str, Any] | None =
                     prompt=row["prompt"],
                     path=np.asarray(row["path"], dtype=np.float32).reshape(-1, 2),
                     speed_waypoints=np.asarray(row["speed_waypoints"], dtype=np.float32).reshape(-1, 2),
+                    vehicles_future=np.asarray(row["vehicles_future"], dtype=np.float32).reshape(
+                        -1, len(manifest["open_loop_horizons_s"]), 2),
                     commentary=row["commentary"],
                     question=row["question"],
                     answer=row["answer"],
