@@ -18,10 +18,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import ray
 
+from clear.atomic import write_text_atomic
 from clear.config import ConfigError, config_hash, load_config, to_dict
-from clear.data.shards import MANIFEST, read_manifest, write_manifest, write_shard
+from clear.data.shards import MANIFEST, TOKENIZER_FILE, read_manifest, sha256_file, write_manifest, write_shard
 from clear.envs import DriveEnv, DriveEnvConfig, make_env_config
 from clear.envs.controller import world_to_ego
 from clear.envs.labels import LabelConfig, episode_labels
@@ -45,6 +47,7 @@ class PrepConfig:
     routes_per_task: int = 2  # routes driven (and one shard written) per Ray task
     seed: int = 0
     overwrite: bool = False  # replace a dataset made with a different config
+    tokenizer_vocab_size: int = 512  # the tiny preset's BPE tokenizer, trained on the dataset's text
     env: DriveEnvConfig = field(default_factory=lambda: DriveEnvConfig(suite="train"))
     labels: LabelConfig = field(default_factory=LabelConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
@@ -194,7 +197,9 @@ class PrepRecipe:
                     self.config, chunk, split, str(self.root / name)))
         shards = _gather_with_progress(refs)
         shards.sort(key=lambda e: e["file"])
+        tokenizer = self.train_tokenizer(shards)
         manifest = {
+            "tokenizer": tokenizer,
             "config_hash": self.hash,
             "created_unix": time.time(),
             "image_shape": [self.config.env.image_height, self.config.env.image_width, 3],
@@ -209,6 +214,21 @@ class PrepRecipe:
         }
         write_manifest(self.root, manifest)
         return manifest
+
+    def train_tokenizer(self, shards: list[dict]) -> dict:
+        """The tiny preset's tokenizer, trained offline on this dataset's text (train split only)."""
+        from clear.models.tokenizer import tokenizer_to_json, train_tokenizer
+
+        columns = ["prompt", "commentary", "question", "answer"]
+        texts: list[str] = []
+        for entry in shards:
+            if entry["split"] == "train":
+                table = pq.read_table(self.root / entry["file"], columns=columns)
+                for column in columns:
+                    texts.extend(table.column(column).to_pylist())
+        tokenizer = train_tokenizer(texts, vocab_size=self.config.tokenizer_vocab_size)
+        path = write_text_atomic(self.root / TOKENIZER_FILE, tokenizer_to_json(tokenizer))
+        return {"file": TOKENIZER_FILE, "sha256": sha256_file(path), "vocab_size": len(tokenizer)}
 
     def cleanup(self) -> None:
         if self.owns_ray:

@@ -45,7 +45,7 @@ def ray_cluster() -> Iterator[RayTestCluster]:
         initialize_head=True,
         head_node_args={
             "num_cpus": 1,
-            "include_dashboard": False,
+            "include_dashboard": True,  # Ray Train needs the state API (dashboard) on the head
             "resources": {},
             # Notice a removed node in ~2 s instead of ~15 s (period x threshold); a live but slow node
             # still has the default 10 s per health check before a check counts as failed.

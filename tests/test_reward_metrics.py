@@ -109,3 +109,18 @@ def test_speed_limit_violation_case():
     assert m["infractions"]["speeding"] == 1
     assert m["success"] is False
     assert m["driving_score"] == pytest.approx(100.0 * 0.8)
+
+
+def test_open_loop_metrics_by_hand():
+    from clear.envs.open_loop import open_loop_metrics
+
+    target = np.zeros((2, 12, 2))
+    target[:, :, 0] = np.arange(1, 13) * 2.5  # 10 m/s straight ahead
+    predicted = target.copy()
+    predicted[0, :, 1] += 1.0  # sample 0: 1 m to the left everywhere
+    vehicles = np.full((2, 3, 3, 2), np.nan)
+    vehicles[1, 0, 1] = [target[1, 7, 0] + 3.0, 0.5]  # a vehicle 3 m ahead of sample 1's 2 s position
+    m = open_loop_metrics(predicted, target, vehicles, [1.0, 2.0, 3.0], 0.25)
+    assert m["l2_1s"] == pytest.approx(0.5) and m["l2_3s"] == pytest.approx(0.5)
+    assert m["collision_rate_2s"] == 0.5 and m["collision_rate_1s"] == 0.0
+    assert m["collision_rate"] == 0.5

@@ -23,6 +23,7 @@ import pyarrow.parquet as pq
 from clear.atomic import write_json_atomic
 
 MANIFEST = "manifest.json"
+TOKENIZER_FILE = "tokenizer.json"  # the tiny preset's tokenizer, trained at prep time
 FORMAT_VERSION = 1
 
 SCHEMA = pa.schema([
@@ -161,6 +162,17 @@ def iter_samples(root: str | Path, split: str, manifest: dict[str, Any] | None =
                     route_id=row["route_id"],
                     step=row["step"],
                 )
+
+
+def load_tokenizer_json(root: str | Path, manifest: dict[str, Any]) -> str:
+    """The dataset's tokenizer (JSON text), checked against the manifest."""
+    entry = manifest.get("tokenizer")
+    if not entry:
+        raise DatasetError(f"dataset at {root} has no tokenizer in its manifest: re-run prep")
+    path = Path(root) / entry["file"]
+    if not path.is_file() or sha256_file(path) != entry["sha256"]:
+        raise DatasetError(f"dataset tokenizer {path} is missing or does not match its manifest checksum")
+    return path.read_text()
 
 
 def load_split(root: str | Path, split: str, expected_config_hash: str | None = None) -> list[Sample]:

@@ -30,8 +30,9 @@ class ClusterConfig:
     address: str | None = None
     # CPUs the embedded local node offers (ignored when joining an existing cluster).
     num_cpus: int = 2
-    # Start Ray's dashboard with the embedded node (costs ~0.3 GiB of memory and a port).
-    include_dashboard: bool = False
+    # Start Ray's dashboard with the embedded node (~0.3 GiB, a port on dashboard_host). On by default:
+    # Ray Train's controller watchdog uses the state API it serves, and warns every second without it.
+    include_dashboard: bool = True
     # Interface the embedded dashboard binds; keep it on loopback unless it must be reachable.
     dashboard_host: str = "127.0.0.1"
     # Custom resource every simulator actor requires (on a real cluster e.g. "accelerator_type:V100").

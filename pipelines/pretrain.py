@@ -1,0 +1,291 @@
+"""Stage ``pretrain``: imitation learning of the SimLingo-style VLA, its LLM adapted with LoRA.
+
+The learner group is a Ray Train ``TorchTrainer`` whose workers are placed with the learner resource
+tag (DDP: gloo on CPU, nccl on GPU). Loss: smooth-L1 on path and speed waypoints + cross-entropy on the
+language answer tokens (commentary and VQA). AdamW with weight decay and a cosine schedule with
+warm-up. Every epoch: validation open-loop metrics (L2 at 1/2/3 s, collision rate against the logged
+vehicles), a checkpoint through Ray Train (so a restarted run resumes from it) and the metrics in
+MLflow. The final VLA checkpoint rebuilds its model from the config stored inside it.
+
+    python pipelines/pretrain.py [--config pipelines/configs/pretrain.yaml] [key=value ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shutil
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import ray
+import torch
+
+from clear.config import ConfigError, config_hash, load_config, to_dict
+from clear.data.shards import Sample, load_split, load_tokenizer_json, read_manifest
+from clear.envs.open_loop import open_loop_metrics
+from clear.models.vla import VLAConfig
+from clear.platform import ClusterConfig, connect, shutdown
+from clear.platform.tracking import Tracker, TrackingConfig
+
+DEFAULT_CONFIG = Path(__file__).parent / "configs" / "pretrain.yaml"
+CHECKPOINT_FILE = "vla.pt"
+TRAIN_STATE_FILE = "train_state.pt"
+
+
+@dataclass
+class OptimConfig:
+    """AdamW + cosine schedule with linear warm-up (paper: lr 3e-5, weight decay 0.1)."""
+
+    lr: float = 3e-4
+    weight_decay: float = 0.1
+    warmup_steps: int = 20
+    min_lr_ratio: float = 0.1  # cosine decays to lr * min_lr_ratio
+    grad_clip: float = 1.0
+
+
+@dataclass
+class PretrainConfig:
+    """One IL pretraining run."""
+
+    data_dir: str = "runs/data"  # the prep stage's output
+    output_dir: str = "runs/pretrain"  # final checkpoint + Ray Train run storage
+    run_name: str = "pretrain"  # Ray Train run name: re-running with the same name resumes it
+    epochs: int = 8
+    batch_size: int = 16  # per learner worker
+    num_workers: int = 1  # learner group size (DDP)
+    use_gpu: bool = False
+    cpus_per_worker: float = 1.0
+    max_failures: int = 1  # learner failures Ray Train recovers from (restores the latest checkpoint)
+    language_weight: float = 0.2  # weight of the language cross-entropy next to the waypoint losses
+    seed: int = 0
+    model: VLAConfig = field(default_factory=VLAConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+
+    def validate(self) -> None:
+        for key in ("epochs", "batch_size", "num_workers"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"config key '{key}': must be >= 1")
+        self.model.validate()
+        self.cluster.validate()
+
+
+# -- data -------------------------------------------------------------------------------------------
+def sample_observation(sample: Sample) -> dict[str, Any]:
+    """A dataset sample in the env's observation format (what the VLA consumes at RL time too)."""
+    return {"image": sample.image, "speed": np.array([sample.speed], dtype=np.float32),
+            "target_points": sample.target_points, "command": sample.command,
+            "speed_limit": np.array([sample.speed_limit], dtype=np.float32), "prompt": sample.prompt}
+
+
+def language_pair(sample: Sample, index: int) -> tuple[str, str]:
+    """(prompt, answer): half the samples train commentary, half the VQA question (SimLingo's mix)."""
+    if index % 2 == 0:
+        return sample.prompt, sample.commentary
+    return f"{sample.prompt} {sample.question}", sample.answer
+
+
+def make_batch(model, tokenizer, samples: list[Sample], indices: list[int]):
+    observations, answers = [], []
+    for sample, index in zip(samples, indices):
+        obs = sample_observation(sample)
+        obs["prompt"], answer = language_pair(sample, index)
+        observations.append(obs)
+        answers.append(answer)
+    return model.preprocess(observations, tokenizer, answers=answers,
+                            path_targets=np.stack([s.path for s in samples]),
+                            speed_targets=np.stack([s.speed_waypoints for s in samples]))
+
+
+def cosine_with_warmup(optim: OptimConfig, total_steps: int):
+    def factor(step: int) -> float:
+        if step < optim.warmup_steps:
+            return (step + 1) / optim.warmup_steps
+        progress = min(1.0, (step - optim.warmup_steps) / max(1, total_steps - optim.warmup_steps))
+        return optim.min_lr_ratio + (1 - optim.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+    return factor
+
+
+# -- the learner worker (runs inside Ray Train) -------------------------------------------------------
+def train_loop_per_worker(loop_config: dict) -> None:
+    import ray.train
+    import ray.train.torch
+    import torch.distributed as dist
+
+    from clear.models.checkpoint import save_checkpoint
+    from clear.models.tokenizer import tokenizer_from_json
+    from clear.models.vla import build_vla, vla_loss
+
+    cfg: PretrainConfig = loop_config["config"]
+    context = ray.train.get_context()
+    rank, world = context.get_world_rank(), context.get_world_size()
+    torch.manual_seed(cfg.seed)
+    manifest = read_manifest(cfg.data_dir, loop_config["dataset_hash"])
+    tokenizer = tokenizer_from_json(load_tokenizer_json(cfg.data_dir, manifest))
+    train = load_split(cfg.data_dir, "train")[rank::world]  # each rank its slice of the samples
+    val = load_split(cfg.data_dir, "val")[rank::world]
+    horizons, dt = manifest["open_loop_horizons_s"], manifest["labels"]["speed_dt"]
+
+    model = build_vla(cfg.model, tokenizer)
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(trainable, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    steps_per_epoch = math.ceil(len(train) / cfg.batch_size)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, cosine_with_warmup(cfg.optim, cfg.epochs * steps_per_epoch))
+    start_epoch, global_step = 0, 0
+    checkpoint = ray.train.get_checkpoint()
+    if checkpoint is not None:  # resume: weights, optimizer, schedule and counters
+        with checkpoint.as_directory() as folder:
+            state = torch.load(Path(folder) / TRAIN_STATE_FILE, map_location="cpu", weights_only=True)
+        model.load_state_dict(state["model"], strict=False)
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        start_epoch, global_step = state["epoch"] + 1, state["global_step"]
+        torch.set_rng_state(state["rng"])
+    ddp_model = ray.train.torch.prepare_model(model)
+    device = next(model.parameters()).device
+    tracker = Tracker(cfg.tracking, loop_config["run_id"]) if rank == 0 else None
+    if tracker is not None:  # where the learner group actually runs (placement by the learner tag)
+        tracker.set_tag("rank0_node_id", context.get_node_id() if hasattr(context, "get_node_id")
+                        else ray.get_runtime_context().get_node_id())
+
+    def validate() -> dict[str, float]:
+        model.eval()
+        sums: dict[str, float] = {}
+        with torch.no_grad():
+            for k in range(0, len(val), cfg.batch_size):
+                chunk = val[k:k + cfg.batch_size]
+                batch = make_batch(model, tokenizer, chunk, list(range(k, k + len(chunk)))).to(device)
+                output = model(batch, compute_language=True)
+                losses = vla_loss(output, batch, language_weight=cfg.language_weight)
+                metrics = open_loop_metrics(output.speed.cpu().numpy(), batch.speed_target.cpu().numpy(),
+                                            np.stack([s.vehicles_future for s in chunk]), horizons, dt)
+                metrics.update({f"loss_{name}": float(v) for name, v in losses.items()})
+                for name, value in metrics.items():
+                    sums[name] = sums.get(name, 0.0) + value * len(chunk)
+        names = sorted(sums)
+        totals = torch.tensor([sums[n] for n in names] + [float(len(val))], dtype=torch.float64)
+        if dist.is_available() and dist.is_initialized():
+            dist.all_reduce(totals)
+        model.train()
+        return {f"val_{n}": float(totals[i] / max(totals[-1], 1.0)) for i, n in enumerate(names)}
+
+    if start_epoch == 0 and tracker is not None:
+        tracker.log_metrics(validate(), step=0)  # the untrained model, for comparison
+    elif start_epoch == 0:
+        validate()  # every rank joins the all-reduce
+    for epoch in range(start_epoch, cfg.epochs):
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(len(train))
+        running: dict[str, float] = {}
+        for k in range(0, len(order), cfg.batch_size):
+            idx = [int(i) for i in order[k:k + cfg.batch_size]]
+            batch = make_batch(model, tokenizer, [train[i] for i in idx], idx).to(device)
+            losses = vla_loss(ddp_model(batch, compute_language=True), batch, language_weight=cfg.language_weight)
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(trainable, cfg.optim.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            global_step += 1
+            for name, value in losses.items():
+                running[name] = running.get(name, 0.0) + float(value.detach()) / steps_per_epoch
+        metrics = {f"train_{n}": v for n, v in running.items()} | validate()
+        metrics.update(epoch=epoch + 1, lr=scheduler.get_last_lr()[0], global_step=global_step)
+        with tempfile.TemporaryDirectory() as folder:
+            saved = None
+            if rank == 0:
+                save_checkpoint(Path(folder) / CHECKPOINT_FILE, model, tokenizer,
+                                extra={"epoch": epoch + 1, "global_step": global_step,
+                                       "dataset_hash": loop_config["dataset_hash"],
+                                       "val_l2_3s": metrics.get("val_l2_3s", float("nan"))})
+                torch.save({"model": {n: p.detach().cpu() for n, p in model.state_dict().items()},
+                            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                            "epoch": epoch, "global_step": global_step,
+                            "rng": torch.get_rng_state()}, Path(folder) / TRAIN_STATE_FILE)
+                saved = ray.train.Checkpoint.from_directory(folder)
+                tracker.log_metrics(metrics, step=epoch + 1)
+            ray.train.report(metrics, checkpoint=saved)  # every rank reports (Ray Train V2)
+
+
+# -- the driver -------------------------------------------------------------------------------------------
+class PretrainRecipe:
+    """setup -> train -> save_checkpoint -> cleanup."""
+
+    def __init__(self, config: PretrainConfig):
+        self.config = config
+        self.output = Path(config.output_dir).resolve()
+        self.owns_ray = False
+        self.manifest: dict = {}
+        self.tracker = Tracker(config.tracking)
+
+    def setup(self) -> None:
+        self.manifest = read_manifest(self.config.data_dir)  # fail before starting anything
+        if self.manifest["image_shape"][:2] != [self.config.model.image_height, self.config.model.image_width]:
+            raise ConfigError(f"config key 'model.image_height/width': the dataset's images are "
+                              f"{self.manifest['image_shape'][:2]}, the model expects "
+                              f"{[self.config.model.image_height, self.config.model.image_width]}")
+        self.owns_ray = connect(self.config.cluster)
+        self.tracker.start(self.config.run_name, to_dict(self.config),
+                           {"stage": "pretrain", "dataset_manifest_hash": self.manifest["config_hash"],
+                            "config_hash": config_hash(self.config)})
+
+    def train(self):
+        from ray.train import FailureConfig, RunConfig, ScalingConfig
+        from ray.train.torch import TorchTrainer
+
+        cfg = self.config
+        resources = {"CPU": cfg.cpus_per_worker, cfg.cluster.learner_resource: 1}
+        trainer = TorchTrainer(
+            train_loop_per_worker,
+            train_loop_config={"config": cfg, "run_id": self.tracker.run_id,
+                               "dataset_hash": self.manifest["config_hash"]},
+            scaling_config=ScalingConfig(num_workers=cfg.num_workers, use_gpu=cfg.use_gpu,
+                                         resources_per_worker=resources),
+            run_config=RunConfig(name=cfg.run_name, storage_path=str(self.output / "ray_train"),
+                                 failure_config=FailureConfig(max_failures=cfg.max_failures)),
+        )
+        return trainer.fit()
+
+    def save_checkpoint(self, result) -> Path:
+        if result.checkpoint is None:
+            raise RuntimeError("pretraining finished without a checkpoint")
+        final = self.output / CHECKPOINT_FILE
+        self.output.mkdir(parents=True, exist_ok=True)
+        with result.checkpoint.as_directory() as folder:
+            tmp = final.with_name(f".{final.name}.tmp")
+            shutil.copyfile(Path(folder) / CHECKPOINT_FILE, tmp)
+            tmp.replace(final)
+        self.tracker.log_artifact(final, artifact_path="checkpoints")
+        return final
+
+    def cleanup(self, status: str) -> None:
+        if self.tracker.run_id is not None:
+            self.tracker.end(status)
+        if self.owns_ray:
+            shutdown()
+
+
+def main(argv: list[str] | None = None) -> Path:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG))
+    parser.add_argument("overrides", nargs="*", help="key=value config overrides")
+    args = parser.parse_args(argv)
+    recipe = PretrainRecipe(load_config(PretrainConfig, args.config, args.overrides))
+    status = "FAILED"
+    try:
+        recipe.setup()
+        final = recipe.save_checkpoint(recipe.train())
+        status = "FINISHED"
+    finally:
+        recipe.cleanup(status)
+    print(f"pretrain: checkpoint {final} (MLflow run {recipe.tracker.run_id})", file=sys.stderr)
+    return final
+
+
+if __name__ == "__main__":
+    main()

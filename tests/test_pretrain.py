@@ -1,0 +1,85 @@
+"""Stage pretrain: Ray Train learners on learner-tagged nodes, IL lowers validation L2, MLflow run,
+checkpoint that rebuilds its model, resume from the latest checkpoint."""
+
+import numpy as np
+import pytest
+from mlflow.tracking import MlflowClient
+
+from clear.config import ConfigError, load_config
+from clear.data.shards import DatasetError
+from clear.models.checkpoint import load_checkpoint
+from pipelines.prep import DEFAULT_CONFIG as PREP_CONFIG, PrepConfig, PrepRecipe
+from pipelines.pretrain import DEFAULT_CONFIG, PretrainConfig, PretrainRecipe
+
+
+def _run_pretrain(overrides):
+    recipe = PretrainRecipe(load_config(PretrainConfig, DEFAULT_CONFIG, overrides))
+    status = "FAILED"
+    try:
+        recipe.setup()
+        final = recipe.save_checkpoint(recipe.train())
+        status = "FINISHED"
+    finally:
+        recipe.cleanup(status)
+    return recipe, final
+
+
+@pytest.fixture(scope="module")
+def pretrained(ray_cluster, tmp_path_factory):
+    root = tmp_path_factory.mktemp("pretrain")
+    prep = PrepRecipe(load_config(PrepConfig, PREP_CONFIG, [f"output_dir={root / 'data'}", "num_routes=4",
+                                                             "max_steps_per_route=60", "routes_per_task=2"]))
+    prep.setup()
+    prep.run()
+    overrides = [f"data_dir={root / 'data'}", f"output_dir={root / 'out'}", "epochs=3", "batch_size=16",
+                 f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}", f"tracking.artifact_root={root / 'art'}"]
+    recipe, final = _run_pretrain(overrides)
+    return recipe, final, overrides, root, ray_cluster
+
+
+def _history(recipe, key):
+    client = MlflowClient(tracking_uri=recipe.tracker.uri)
+    return sorted((m.step, m.value) for m in client.get_metric_history(recipe.tracker.run_id, key))
+
+
+def test_pretraining_lowers_validation_l2_and_logs_to_mlflow(pretrained):
+    recipe, final, _, _, cluster = pretrained
+    l2 = _history(recipe, "val_l2_3s")
+    assert [step for step, _ in l2] == [0, 1, 2, 3]  # step 0 is the untrained model
+    assert l2[-1][1] < l2[0][1]  # IL lowers the open-loop error
+    client = MlflowClient(tracking_uri=recipe.tracker.uri)
+    run = client.get_run(recipe.tracker.run_id)
+    assert run.info.status == "FINISHED"
+    assert run.data.tags["dataset_manifest_hash"] == recipe.manifest["config_hash"]
+    assert run.data.params["model.preset"] == "tiny" and run.data.params["optim.weight_decay"] == "0.1"
+    assert [a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")] == ["checkpoints/vla.pt"]
+    assert run.data.tags["rank0_node_id"] == cluster.learner_node_id  # learners land by the learner tag
+
+
+def test_final_checkpoint_rebuilds_the_model(pretrained):
+    _, final, _, _, _ = pretrained
+    model, tokenizer, extra = load_checkpoint(final)
+    assert extra["epoch"] == 3
+    obs = {"image": np.zeros((64, 128, 3), np.uint8), "speed": np.array([10.0], np.float32),
+           "target_points": np.array([[20.0, 0.0], [50.0, 0.0]], np.float32), "command": 0,
+           "speed_limit": np.array([25.0], np.float32), "prompt": "Current speed: 10.0 m/s."}
+    out = model.plan([obs], tokenizer)
+    assert out.path.shape == (1, 20, 2) and np.isfinite(out.speed.numpy()).all()
+
+
+def test_restart_resumes_from_the_latest_checkpoint(pretrained):
+    recipe, _, overrides, _, _ = pretrained
+    resumed, _ = _run_pretrain([o for o in overrides if not o.startswith("epochs=")] + ["epochs=4"])
+    epochs = _history(resumed, "epoch")
+    assert [value for _, value in epochs] == [4.0]  # only the missing epoch ran
+    first_steps = _history(recipe, "global_step")
+    steps = _history(resumed, "global_step")
+    per_epoch = first_steps[-1][1] / 3
+    assert steps[-1][1] == pytest.approx(4 * per_epoch)  # the step counter continued
+
+
+def test_bad_pretrain_input_is_refused(tmp_path):
+    with pytest.raises(DatasetError, match="no dataset manifest"):
+        PretrainRecipe(load_config(PretrainConfig, DEFAULT_CONFIG, [f"data_dir={tmp_path}"])).setup()
+    with pytest.raises(ConfigError, match="preset"):
+        load_config(PretrainConfig, DEFAULT_CONFIG, ["model.preset=gpt5"])
