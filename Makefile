@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 # CPU torch first, pinned, so no multi-GB CUDA build is pulled in as a dependency.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: install run test bench clean
+.PHONY: install run demo test bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,6 +19,9 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 run: install
+	SDL_VIDEODRIVER=dummy $(PY) pipelines/full.py $(ARGS)
+
+demo: install
 	SDL_VIDEODRIVER=dummy $(PY) pipelines/sim_demo.py $(ARGS)
 
 test: install
@@ -26,6 +29,8 @@ test: install
 
 bench: install
 	$(PY) benchmarks/sim_throughput.py
+	$(PY) benchmarks/env_settings.py
+	$(PY) benchmarks/vla_throughput.py
 
 clean:
 	rm -rf $(VENV) runs mlflow.db

@@ -1,0 +1,52 @@
+"""The main jobs run end to end on the embedded local default (as their own processes, like a user)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_sim_demo_runs_and_writes_its_outputs(tmp_path):
+    out = tmp_path / "demo"
+    proc = subprocess.run(
+        [sys.executable, "pipelines/sim_demo.py", "episodes=3", f"output_dir={out}", "pool.num_actors=1",
+         "record_route_id=20"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+        env={**__import__("os").environ, "RAY_AUTH_MODE": "disabled", "SDL_VIDEODRIVER": "dummy"},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == 3
+    assert 0.0 <= summary["expert"]["driving_score"] <= 100.0
+    assert (out / "episode.gif").stat().st_size > 0
+
+
+def test_sim_demo_rejects_a_bad_key_before_starting_ray(tmp_path):
+    proc = subprocess.run([sys.executable, "pipelines/sim_demo.py", "pool.num_actorz=1"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "num_actorz" in proc.stderr
+    assert "Started a local Ray instance" not in proc.stderr
+
+
+def test_full_pipeline_runs_prep_then_pretrain(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "pipelines/full.py"), f"prep.output_dir={tmp_path / 'data'}", "prep.num_routes=2",
+         "prep.max_steps_per_route=30", f"pretrain.output_dir={tmp_path / 'pretrain'}", "pretrain.epochs=1",
+         f"tracking.tracking_uri=sqlite:///{tmp_path / 'mlflow.db'}", f"tracking.artifact_root={tmp_path / 'art'}"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=600,
+        env={**__import__("os").environ, "RAY_AUTH_MODE": "disabled", "SDL_VIDEODRIVER": "dummy"},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout[proc.stdout.index("{"):])
+    assert Path(summary["pretrain_checkpoint"]).is_file()
+    assert summary["splits"]["train"]["samples"] > 0 and summary["splits"]["val"]["samples"] > 0
+
+
+def test_full_pipeline_validates_every_stage_before_work(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "pipelines/full.py"), "pretrain.model.preset=huge"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "preset" in proc.stderr
+    assert not (tmp_path / "runs").exists()  # nothing was written
