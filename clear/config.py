@@ -67,3 +67,15 @@ def config_hash(config: Any) -> str:
 
     payload = json.dumps(to_dict(config), sort_keys=True, default=str).encode()
     return hashlib.sha256(payload).hexdigest()[:16]
+
+
+def parse_stage_args(schema: type[T], default_config: str | Path, description: str,
+                     argv: Sequence[str] | None = None) -> T:
+    """The command line every stage takes: ``[--config FILE.yaml] [key=value ...]``, validated."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--config", default=str(default_config), help="YAML config file")
+    parser.add_argument("overrides", nargs="*", help="key=value config overrides")
+    args = parser.parse_args(argv)
+    return load_config(schema, args.config, args.overrides)

@@ -10,17 +10,16 @@ config; pretrain resumes its Ray Train run from the latest checkpoint.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from clear.config import load_config
+from clear.config import parse_stage_args
 from clear.platform import ClusterConfig, connect, shutdown
 from clear.platform.tracking import TrackingConfig
 from pipelines.prep import PrepConfig, PrepRecipe
-from pipelines.pretrain import PretrainConfig, PretrainRecipe
+from pipelines.pretrain import PretrainConfig, run_pretrain
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "full.yaml"
 
@@ -44,24 +43,14 @@ class FullConfig:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=str(DEFAULT_CONFIG))
-    parser.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. prep.num_routes=8")
-    args = parser.parse_args(argv)
-    config = load_config(FullConfig, args.config, args.overrides)  # every stage validated up front
+    # Every stage's config is validated here, before any stage starts.
+    config = parse_stage_args(FullConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv)
     owns_ray = connect(config.cluster)
     try:
         prep = PrepRecipe(config.prep)
         prep.setup()
         manifest = prep.run()
-        pretrain = PretrainRecipe(config.pretrain)
-        status = "FAILED"
-        try:
-            pretrain.setup()
-            checkpoint = pretrain.save_checkpoint(pretrain.train())
-            status = "FINISHED"
-        finally:
-            pretrain.cleanup(status)
+        pretrain, checkpoint = run_pretrain(config.pretrain)
     finally:
         if owns_ray:
             shutdown()

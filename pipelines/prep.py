@@ -11,7 +11,6 @@ route. The manifest is written last, so an interrupted prep leaves no dataset th
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from dataclasses import dataclass, field
@@ -22,7 +21,7 @@ import pyarrow.parquet as pq
 import ray
 
 from clear.atomic import write_text_atomic
-from clear.config import ConfigError, config_hash, load_config, to_dict
+from clear.config import ConfigError, config_hash, parse_stage_args, to_dict
 from clear.data.shards import MANIFEST, TOKENIZER_FILE, read_manifest, sha256_file, write_manifest, write_shard
 from clear.envs import DriveEnv, DriveEnvConfig, make_env_config
 from clear.envs.controller import world_to_ego
@@ -248,11 +247,7 @@ def _gather_with_progress(refs: list) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=str(DEFAULT_CONFIG))
-    parser.add_argument("overrides", nargs="*", help="key=value config overrides")
-    args = parser.parse_args(argv)
-    recipe = PrepRecipe(load_config(PrepConfig, args.config, args.overrides))
+    recipe = PrepRecipe(parse_stage_args(PrepConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv))
     recipe.setup()
     try:
         manifest = recipe.run()

@@ -12,7 +12,6 @@ MLflow. The final VLA checkpoint rebuilds its model from the config stored insid
 
 from __future__ import annotations
 
-import argparse
 import math
 import shutil
 import sys
@@ -22,10 +21,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import ray
 import torch
 
-from clear.config import ConfigError, config_hash, load_config, to_dict
+from clear.config import ConfigError, config_hash, parse_stage_args, to_dict
 from clear.data.shards import Sample, load_split, load_tokenizer_json, read_manifest
 from clear.envs.open_loop import open_loop_metrics
 from clear.models.vla import VLAConfig
@@ -270,12 +268,9 @@ class PretrainRecipe:
             shutdown()
 
 
-def main(argv: list[str] | None = None) -> Path:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=str(DEFAULT_CONFIG))
-    parser.add_argument("overrides", nargs="*", help="key=value config overrides")
-    args = parser.parse_args(argv)
-    recipe = PretrainRecipe(load_config(PretrainConfig, args.config, args.overrides))
+def run_pretrain(config: PretrainConfig) -> tuple[PretrainRecipe, Path]:
+    """The whole stage; the MLflow run ends FINISHED or FAILED whatever happens."""
+    recipe = PretrainRecipe(config)
     status = "FAILED"
     try:
         recipe.setup()
@@ -283,6 +278,12 @@ def main(argv: list[str] | None = None) -> Path:
         status = "FINISHED"
     finally:
         recipe.cleanup(status)
+    return recipe, final
+
+
+def main(argv: list[str] | None = None) -> Path:
+    config = parse_stage_args(PretrainConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv)
+    recipe, final = run_pretrain(config)
     print(f"pretrain: checkpoint {final} (MLflow run {recipe.tracker.run_id})", file=sys.stderr)
     return final
 

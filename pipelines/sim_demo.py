@@ -9,7 +9,6 @@ is recorded as a GIF with the executed waypoints drawn on it.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -17,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from clear.atomic import write_json_atomic
-from clear.config import load_config, to_dict
+from clear.config import parse_stage_args, to_dict
 from clear.envs import DriveEnv, DriveEnvConfig, DriveEnvFactory, make_env_config
 from clear.envs.recording import record_episode
 from clear.envs.suite_eval import aggregate
@@ -64,11 +63,7 @@ def drive_expert_through_pool(pool: SimulatorPool, episodes: int, seed: int) -> 
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=str(DEFAULT_CONFIG))
-    parser.add_argument("overrides", nargs="*", help="key=value config overrides")
-    args = parser.parse_args(argv)
-    config = load_config(SimDemoConfig, args.config, args.overrides)  # fails before any work
+    config = parse_stage_args(SimDemoConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv)  # fails before work
 
     output = Path(config.output_dir)
     owns_ray = connect(config.cluster)

@@ -19,6 +19,14 @@ from typing import Any, Iterator  # noqa: E402
 import pytest  # noqa: E402
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
 @dataclass
 class RayTestCluster:
     """A running heterogeneous test cluster: a bare head, a "sim" node and a "learner" node."""
@@ -46,6 +54,7 @@ def ray_cluster() -> Iterator[RayTestCluster]:
         head_node_args={
             "num_cpus": 1,
             "include_dashboard": True,  # Ray Train needs the state API (dashboard) on the head
+            "dashboard_port": _free_port(),  # the default 8265 may be taken by another local Ray
             "resources": {},
             # Notice a removed node in ~2 s instead of ~15 s (period x threshold); a live but slow node
             # still has the default 10 s per health check before a check counts as failed.

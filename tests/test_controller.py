@@ -1,7 +1,6 @@
 """The controller g tracks waypoint paths within stated tolerances."""
 
 import numpy as np
-import pytest
 
 from clear.envs import make_env
 from clear.envs.controller import ego_to_world, world_to_ego

@@ -9,19 +9,11 @@ from clear.config import ConfigError, load_config
 from clear.data.shards import DatasetError
 from clear.models.checkpoint import load_checkpoint
 from pipelines.prep import DEFAULT_CONFIG as PREP_CONFIG, PrepConfig, PrepRecipe
-from pipelines.pretrain import DEFAULT_CONFIG, PretrainConfig, PretrainRecipe
+from pipelines.pretrain import DEFAULT_CONFIG, PretrainConfig, PretrainRecipe, run_pretrain
 
 
 def _run_pretrain(overrides):
-    recipe = PretrainRecipe(load_config(PretrainConfig, DEFAULT_CONFIG, overrides))
-    status = "FAILED"
-    try:
-        recipe.setup()
-        final = recipe.save_checkpoint(recipe.train())
-        status = "FINISHED"
-    finally:
-        recipe.cleanup(status)
-    return recipe, final
+    return run_pretrain(load_config(PretrainConfig, DEFAULT_CONFIG, overrides))
 
 
 @pytest.fixture(scope="module")

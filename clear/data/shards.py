@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
@@ -20,7 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from clear.atomic import write_json_atomic
+from clear.atomic import atomic_output, write_json_atomic
 
 MANIFEST = "manifest.json"
 TOKENIZER_FILE = "tokenizer.json"  # the tiny preset's tokenizer, trained at prep time
@@ -60,17 +58,9 @@ def sha256_file(path: Path) -> str:
 def write_shard(rows: list[dict[str, Any]], path: str | Path) -> dict[str, Any]:
     """Write rows as one Parquet shard atomically; returns its manifest entry."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     table = pa.Table.from_pylist(rows, schema=SCHEMA)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_output(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; datasets and artifacts are shared
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return {"file": path.name, "rows": len(rows), "sha256": sha256_file(path),
             "route_ids": sorted({int(r["route_id"]) for r in rows})}
 

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Callable, Sequence
 
 import imageio.v3 as iio
 import numpy as np
+
+from clear.atomic import atomic_output
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 
@@ -20,19 +20,11 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: int) -> Pat
         raise ValueError(f"recording path {path} must end in one of {VIDEO_SUFFIXES}")
     if not frames:
         raise ValueError("no frames to write")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent, prefix=f".{path.stem}.")
-    os.close(fd)
-    try:
+    with atomic_output(path, suffix=path.suffix) as tmp:
         if path.suffix == ".gif":
             iio.imwrite(tmp, np.stack(frames), duration=1000 / fps, loop=0)
-        else:  # needs imageio-ffmpeg, installed with the ``video`` extra
+        else:  # MP4 needs the imageio-ffmpeg package
             iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264")
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; datasets and artifacts are shared
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 

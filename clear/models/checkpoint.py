@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import os
 import pickle
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from clear.atomic import atomic_output
 from clear.config import to_dict
 from clear.models.tokenizer import tokenizer_from_json, tokenizer_to_json
 from clear.models.vla import DrivingVLA, VLAConfig, build_vla
@@ -64,17 +64,10 @@ def save_checkpoint(path: str | Path, model: DrivingVLA, tokenizer, extra: dict 
     weights, state_dict = checkpoint_state_dict(model)
     payload = {"format": CHECKPOINT_FORMAT, "config": to_dict(model.config), "weights": weights,
                "state_dict": state_dict, "tokenizer": tokenizer_to_json(tokenizer), "extra": extra}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_output(path) as tmp, open(tmp, "wb") as handle:
+        torch.save(payload, handle)
+        handle.flush()
+        os.fsync(handle.fileno())
     return path
 
 
