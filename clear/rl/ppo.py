@@ -1,0 +1,359 @@
+"""PPO (clipped surrogate, GAE) in CleanRL's shape: one update that reads top to bottom.
+
+Roles:
+- ``PPOConfig``: the hyperparameters (CaRL's defaults), validated with the offending key in the message.
+- ``ppo_update``: normalize advantages -> minibatch epochs -> ratio -> clipped surrogate, (clipped) value
+  loss, entropy bonus -> grad clip -> approx_kl / clipfrac -> target-KL early stop -> diagnostics.
+- ``MLPActorCritic`` and ``train_gym``: a plain Gaussian agent and the serial single-process trainer for
+  any gymnasium Box env (tests, debugging). The distributed learner reuses ``ppo_update`` unchanged.
+
+Agent interface (what ``ppo_update`` needs): ``agent(obs, actions) -> (logprob, entropy, value)``, each
+(B,), i.e. the agent's ``forward`` evaluates stored actions. Going through ``forward`` (not a custom
+method) is what lets a ``DistributedDataParallel``-wrapped agent all-reduce its gradients. Agents also
+offer CleanRL's ``get_value`` and ``get_action_and_value`` for acting.
+
+Batch sizes are global: with ``world_size`` learners (DD-PPO) each one holds ``total_batch / world_size``
+samples and steps on minibatches of ``minibatch / world_size``; averaging gradients across learners (DDP)
+is the caller's job, as is passing ``reduce_mean`` so every learner takes the same early-stop decision.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from clear.config import ConfigError
+from clear.rl.buffer import Batch, Obs, RolloutBuffer
+
+log = logging.getLogger(__name__)
+
+LR_SCHEDULES = ("constant", "linear")
+
+
+@dataclass
+class PPOConfig:
+    """PPO hyperparameters; batch sizes are global (summed over all learners)."""
+
+    total_batch: int = 1024  # samples per update, all learners together (T x N x world_size)
+    minibatch: int = 256  # samples per gradient step, all learners together
+    epochs: int = 3  # passes over the batch per update (CaRL: 3)
+    clip: float = 0.1  # surrogate clip epsilon, also the value-clip range (CaRL: 0.1)
+    gamma: float = 0.99  # discount
+    gae_lambda: float = 0.95  # GAE lambda
+    ent_coef: float = 0.01  # entropy bonus coefficient
+    vf_coef: float = 0.5  # value loss coefficient
+    max_grad_norm: float = 0.5  # global gradient-norm clip
+    lr: float = 3e-4  # Adam learning rate (start value under the linear schedule)
+    lr_schedule: str = "constant"  # constant | linear (anneal to 0 over the run's updates)
+    clip_value_loss: bool = True  # PPO2-style clipped value loss around the rollout's values
+    target_kl: float | None = None  # stop the update's epochs once the epoch's mean approx_kl exceeds it
+    norm_adv: bool = True  # normalize advantages per (learner-local) minibatch, as CleanRL
+
+    def validate(self, world_size: int = 1) -> None:
+        """Raise ConfigError naming the first bad key."""
+        for key in ("total_batch", "minibatch", "epochs"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"config key '{key}': must be >= 1, got {getattr(self, key)}")
+        if world_size < 1:
+            raise ConfigError(f"world_size must be >= 1, got {world_size}")
+        if self.total_batch % self.minibatch:
+            raise ConfigError(f"config key 'minibatch': {self.minibatch} must divide total_batch {self.total_batch}")
+        if self.total_batch % world_size:
+            raise ConfigError(f"config key 'total_batch': {self.total_batch} must be divisible by the "
+                              f"{world_size} learners")
+        if self.minibatch % world_size:
+            raise ConfigError(f"config key 'minibatch': {self.minibatch} must be divisible by the "
+                              f"{world_size} learners")
+        if self.norm_adv and self.minibatch // world_size < 2:
+            raise ConfigError("config key 'minibatch': advantage normalization needs >= 2 samples per "
+                              "learner minibatch")
+        if not self.clip > 0:
+            raise ConfigError(f"config key 'clip': must be > 0, got {self.clip}")
+        if not 0 < self.gamma <= 1:
+            raise ConfigError(f"config key 'gamma': must be in (0, 1], got {self.gamma}")
+        if not 0 <= self.gae_lambda <= 1:
+            raise ConfigError(f"config key 'gae_lambda': must be in [0, 1], got {self.gae_lambda}")
+        for key in ("ent_coef", "vf_coef"):
+            if getattr(self, key) < 0:
+                raise ConfigError(f"config key '{key}': must be >= 0, got {getattr(self, key)}")
+        if not self.max_grad_norm > 0:
+            raise ConfigError(f"config key 'max_grad_norm': must be > 0, got {self.max_grad_norm}")
+        if not self.lr > 0:
+            raise ConfigError(f"config key 'lr': must be > 0, got {self.lr}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"config key 'lr_schedule': {self.lr_schedule!r} is not one of {LR_SCHEDULES}")
+        if self.target_kl is not None and not self.target_kl > 0:
+            raise ConfigError(f"config key 'target_kl': must be > 0 or None, got {self.target_kl}")
+
+
+def learning_rate(config: PPOConfig, update: int, num_updates: int) -> float:
+    """The lr for update ``update`` (0-based) of ``num_updates``: constant, or linear from lr down to lr / N."""
+    if config.lr_schedule == "linear":
+        return config.lr * (1.0 - update / max(num_updates, 1))
+    return config.lr
+
+
+class ActorCritic(Protocol):
+    """What ``ppo_update`` needs from an agent (an ``nn.Module``, possibly DDP-wrapped)."""
+
+    def __call__(self, obs: Obs, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]: ...  # logprob, entropy, value
+
+    def parameters(self) -> Any: ...
+
+
+# -- loss pieces (pure functions of one minibatch) ---------------------------------------------------------------
+def normalize(advantages: Tensor, eps: float = 1e-8) -> Tensor:
+    return (advantages - advantages.mean()) / (advantages.std() + eps)
+
+
+def clipped_surrogate_loss(ratio: Tensor, advantages: Tensor, clip: float) -> Tensor:
+    """-E[min(r A, clip(r, 1 - eps, 1 + eps) A)], written as CleanRL's max of the negated terms."""
+    return torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip, 1 + clip)).mean()
+
+
+def value_loss(new_values: Tensor, old_values: Tensor, returns: Tensor, clip: float | None) -> Tensor:
+    """0.5 E[(V - R)^2]; with ``clip``, the pessimistic max with V clipped to old_values +- clip."""
+    unclipped = (new_values - returns) ** 2
+    if clip is None:
+        return 0.5 * unclipped.mean()
+    clipped_values = old_values + torch.clamp(new_values - old_values, -clip, clip)
+    return 0.5 * torch.max(unclipped, (clipped_values - returns) ** 2).mean()
+
+
+def approx_kl(logratio: Tensor) -> Tensor:
+    """KL(old || new) estimate E[(r - 1) - log r] (unbiased, >= 0; Schulman's k3)."""
+    return ((logratio.exp() - 1) - logratio).mean()
+
+
+def clip_fraction(ratio: Tensor, clip: float) -> Tensor:
+    """Share of samples whose ratio left [1 - clip, 1 + clip]."""
+    return ((ratio - 1.0).abs() > clip).float().mean()
+
+
+def explained_variance(predicted: Tensor, target: Tensor) -> float:
+    """1 - Var[target - predicted] / Var[target]; nan when the targets are constant."""
+    var_target = target.var()
+    if var_target == 0:
+        return float("nan")
+    return float(1 - (target - predicted).var() / var_target)
+
+
+# -- the update ---------------------------------------------------------------------------------------------------
+def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, batch: Batch, config: PPOConfig, *,
+               world_size: int = 1, generator: torch.Generator | None = None,
+               reduce_mean: Callable[[Tensor], Tensor] | None = None) -> dict[str, float]:
+    """One PPO update on this learner's share of the batch; returns mean diagnostics over the steps done.
+
+    ``batch`` must hold ``total_batch / world_size`` samples. ``reduce_mean`` (e.g. an all-reduce average
+    over the learner group) is applied to the early-stop statistic so all learners stop together.
+    """
+    config.validate(world_size)
+    local_batch, local_minibatch = config.total_batch // world_size, config.minibatch // world_size
+    if len(batch) != local_batch:
+        raise ValueError(f"batch holds {len(batch)} samples; total_batch {config.total_batch} over "
+                         f"{world_size} learner(s) needs {local_batch}")
+    value_clip = config.clip if config.clip_value_loss else None
+    sums: dict[str, Tensor] = {}
+    steps, epochs_done, early_stopped = 0, 0, False
+
+    for epoch in range(config.epochs):
+        epoch_kl = []
+        for mb in batch.minibatches(local_minibatch, generator):
+            new_logprob, entropy, new_value = agent(mb.obs, mb.actions)
+            logratio = new_logprob - mb.logprobs
+            ratio = logratio.exp()
+            with torch.no_grad():
+                kl = approx_kl(logratio)
+                stats = {"approx_kl": kl, "old_approx_kl": (-logratio).mean(),
+                         "clipfrac": clip_fraction(ratio, config.clip)}
+
+            advantages = normalize(mb.advantages) if config.norm_adv else mb.advantages
+            pg_loss = clipped_surrogate_loss(ratio, advantages, config.clip)
+            v_loss = value_loss(new_value, mb.values, mb.returns, value_clip)
+            entropy_mean = entropy.mean()
+            loss = pg_loss - config.ent_coef * entropy_mean + config.vf_coef * v_loss
+
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = nn.utils.clip_grad_norm_(_parameters(optimizer), config.max_grad_norm)
+            optimizer.step()
+
+            stats.update(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(), entropy=entropy_mean.detach(),
+                         grad_norm=grad_norm.detach())
+            for key, value in stats.items():
+                sums[key] = sums.get(key, 0.0) + value.float()
+            epoch_kl.append(kl)
+            steps += 1
+        epochs_done += 1
+
+        if config.target_kl is not None:
+            mean_kl = torch.stack(epoch_kl).mean()
+            if reduce_mean is not None:
+                mean_kl = reduce_mean(mean_kl)
+            if mean_kl > config.target_kl:
+                early_stopped = True
+                break
+
+    diagnostics = {key: float(value) / steps for key, value in sums.items()}
+    diagnostics.update(explained_variance=explained_variance(batch.values, batch.returns),
+                       minibatch_steps=float(steps), epochs=float(epochs_done),
+                       early_stopped=float(early_stopped), lr=float(optimizer.param_groups[0]["lr"]))
+    return diagnostics
+
+
+def _parameters(optimizer: torch.optim.Optimizer) -> list[Tensor]:
+    return [p for group in optimizer.param_groups for p in group["params"]]
+
+
+# -- a plain Gaussian agent for gymnasium Box envs ----------------------------------------------------------------
+def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias: float = 0.0) -> nn.Linear:
+    """CleanRL's orthogonal init."""
+    nn.init.orthogonal_(layer.weight, std)
+    nn.init.constant_(layer.bias, bias)
+    return layer
+
+
+class MLPActorCritic(nn.Module):
+    """CleanRL's continuous-action agent: separate tanh MLPs, diagonal Gaussian, state-independent log std.
+
+    Actions are sampled from the unbounded Gaussian and stored as sampled; only the copy sent to the env
+    is clipped to the action space (``train_gym`` does that), so log-probs stay exact.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 64):
+        super().__init__()
+        self.critic = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, hidden)), nn.Tanh(),
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(),
+            layer_init(nn.Linear(hidden, 1), std=1.0),
+        )
+        self.actor_mean = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, hidden)), nn.Tanh(),
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(),
+            layer_init(nn.Linear(hidden, act_dim), std=0.01),
+        )
+        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+
+    def get_value(self, x: Tensor) -> Tensor:
+        """V(x), shape (B,)."""
+        return self.critic(x).squeeze(-1)
+
+    def distribution(self, x: Tensor) -> torch.distributions.Normal:
+        mean = self.actor_mean(x)
+        return torch.distributions.Normal(mean, self.actor_logstd.expand_as(mean).exp())
+
+    def get_action_and_value(self, x: Tensor, action: Tensor | None = None
+                             ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(action, logprob, entropy, value); samples an action unless one is given."""
+        dist = self.distribution(x)
+        if action is None:
+            action = dist.sample()
+        return action, dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.get_value(x)
+
+    def forward(self, obs: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``ppo_update``'s interface: (logprob, entropy, value) of stored actions."""
+        _, logprob, entropy, value = self.get_action_and_value(obs, actions)
+        return logprob, entropy, value
+
+
+# -- serial single-process trainer --------------------------------------------------------------------------------
+@dataclass
+class TrainHistory:
+    """What ``train_gym`` returns."""
+
+    agent: MLPActorCritic
+    updates: list[dict[str, float]] = field(default_factory=list)  # per update: diagnostics, SPS, global_step
+    episodes: list[tuple[int, float, int]] = field(default_factory=list)  # (global_step, return, length)
+
+    def mean_return(self, last: int = 10) -> float:
+        """Mean undiscounted return of the last ``last`` finished episodes (nan if none)."""
+        returns = [ret for _, ret, _ in self.episodes[-last:]]
+        return float(np.mean(returns)) if returns else float("nan")
+
+
+def train_gym(env_id: str, config: PPOConfig, total_timesteps: int, num_envs: int = 4, seed: int = 0,
+              hidden: int = 64, reward_scale: float = 1.0, env_kwargs: dict | None = None) -> TrainHistory:
+    """Train ``MLPActorCritic`` with PPO on a gymnasium Box env, serially in this process.
+
+    ``config.total_batch`` is the rollout size (T = total_batch / num_envs steps per env); the run does
+    ``total_timesteps // total_batch`` updates. Rewards are multiplied by ``reward_scale`` for learning
+    only (recorded episode returns are unscaled). Episodes are auto-reset in the same step
+    (``AutoresetMode.SAME_STEP``) so truncated episodes bootstrap from their true final observation.
+    """
+    config.validate()
+    if config.total_batch % num_envs:
+        raise ConfigError(f"config key 'total_batch': {config.total_batch} must be divisible by num_envs {num_envs}")
+    num_steps = config.total_batch // num_envs
+    num_updates = total_timesteps // config.total_batch
+    if num_updates < 1:
+        raise ValueError(f"total_timesteps {total_timesteps} is less than one total_batch ({config.total_batch})")
+
+    torch.manual_seed(seed)
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id, **(env_kwargs or {})) for _ in range(num_envs)],
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    if not isinstance(envs.single_action_space, gym.spaces.Box):
+        raise ValueError(f"{env_id}: train_gym needs a Box action space, got {envs.single_action_space}")
+    obs_dim = int(np.prod(envs.single_observation_space.shape))
+    act_dim = int(np.prod(envs.single_action_space.shape))
+    low, high = envs.single_action_space.low, envs.single_action_space.high
+
+    agent = MLPActorCritic(obs_dim, act_dim, hidden)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=config.lr, eps=1e-5)
+    buffer = RolloutBuffer(num_steps, num_envs, (obs_dim,), act_dim)
+    generator = torch.Generator().manual_seed(seed)
+    history = TrainHistory(agent=agent)
+
+    def as_obs(x: np.ndarray) -> Tensor:
+        return torch.as_tensor(np.asarray(x, dtype=np.float32)).reshape(-1, obs_dim)
+
+    next_obs = as_obs(envs.reset(seed=seed)[0])
+    envs.action_space.seed(seed)
+    episode_return, episode_length = np.zeros(num_envs), np.zeros(num_envs, dtype=int)
+    global_step, start = 0, time.perf_counter()
+    try:
+        for update in range(num_updates):
+            optimizer.param_groups[0]["lr"] = learning_rate(config, update, num_updates)
+            buffer.reset()
+            for step in range(num_steps):
+                global_step += num_envs
+                obs = next_obs
+                with torch.no_grad():
+                    action, logprob, _, value = agent.get_action_and_value(obs)
+                env_action = np.clip(action.numpy().reshape(num_envs, *low.shape), low, high)
+                raw_next, reward, terminated, truncated, info = envs.step(env_action)
+                buffer.add(obs, action, logprob, value, torch.as_tensor(reward * reward_scale),
+                           torch.as_tensor(terminated), torch.as_tensor(truncated))
+                if truncated.any():
+                    final_obs = as_obs(np.stack(info["final_obs"][truncated]))
+                    with torch.no_grad():
+                        buffer.set_final_values(step, torch.as_tensor(truncated), agent.get_value(final_obs))
+                next_obs = as_obs(raw_next)
+
+                episode_return += reward
+                episode_length += 1
+                for env in np.flatnonzero(terminated | truncated):
+                    history.episodes.append((global_step, float(episode_return[env]), int(episode_length[env])))
+                    episode_return[env], episode_length[env] = 0.0, 0
+
+            with torch.no_grad():
+                last_values = agent.get_value(next_obs)
+            batch = buffer.finish(last_values, config.gamma, config.gae_lambda)
+            stats = ppo_update(agent, optimizer, batch, config, generator=generator)
+
+            sps = global_step / (time.perf_counter() - start)
+            stats.update(global_step=float(global_step), sps=sps, mean_return=history.mean_return(10))
+            history.updates.append(stats)
+            log.info("update %d/%d step %d SPS %.0f return(last 10) %.1f approx_kl %.4f clipfrac %.3f ev %.3f",
+                     update + 1, num_updates, global_step, sps, stats["mean_return"], stats["approx_kl"],
+                     stats["clipfrac"], stats["explained_variance"])
+    finally:
+        envs.close()
+    return history
