@@ -28,6 +28,7 @@ from clear.platform.sim_pool import (
     SimulatorHost,
     SimulatorPool,
     SimulatorUnavailable,
+    StepBatch,
     derive_seed,
 )
 
@@ -36,6 +37,8 @@ ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
 HORIZON = 5  # toy episodes terminate after this many steps
 HANG_ACTION = 99  # makes the toy env hang, to exercise the step timeout
+SLOW_ACTION = 98  # makes one toy step take SLOW_S, to kill an actor while its calls are in flight
+SLOW_S = 1.0
 SEED_NONE = -1  # obs[0] for an unseeded episode
 
 
@@ -61,6 +64,8 @@ class PlainCounterEnv(gym.Env):
     def step(self, action):
         if action == HANG_ACTION:
             time.sleep(60)
+        if action == SLOW_ACTION:
+            time.sleep(SLOW_S)
         self._t += 1
         return self._obs(), float(action), self._t >= HORIZON, False, {"t": self._t}
 
@@ -299,22 +304,223 @@ def test_exhausted_restarts_raise_simulator_unavailable(ray_cluster, make_pool):
     assert time.monotonic() - started < 5.0  # detected, not waited out
 
 
+# --- groups (double-buffering inside an actor) ----------------------------------------------------
+
+
+def toy_policy(obs: np.ndarray) -> int:
+    """A deterministic action that depends on the observation, so diverging rollouts show up."""
+    return int(obs[1] + obs[2]) % 4
+
+
+def rollout_with_step(pool: SimulatorPool, seed: int, steps: int) -> dict[int, list[tuple]]:
+    """Per env: (obs, reward, terminated, episode id, prev episode id, expert) of each step via pool.step()."""
+    obs = pool.reset(seed=seed)
+    trace: dict[int, list[tuple]] = {g: [] for g in range(pool.num_envs)}
+    for _ in range(steps):
+        batch = pool.step([toy_policy(o) for o in obs], with_expert=True)
+        for row, g in enumerate(batch.env_indices.tolist()):
+            trace[g].append((batch.obs[row].tolist(), batch.rewards[row], bool(batch.terminated[row]),
+                             int(batch.episode_ids[row]), int(batch.prev_episode_ids[row]),
+                             batch.infos[row]["expert_action"]))
+        obs = batch.obs
+    return trace
+
+
+def rollout_double_buffered(pool: SimulatorPool, seed: int, steps: int) -> dict[int, list[tuple]]:
+    """The same rollout, each group resubmitted as soon as its own reply is in (no barrier)."""
+    obs = pool.reset(seed=seed)
+    trace: dict[int, list[tuple]] = {g: [] for g in range(pool.num_envs)}
+    done = [0] * pool.num_groups
+    for q in range(pool.num_groups):
+        envs = pool.group_env_range(q)
+        pool.submit_step(q, [toy_policy(obs[g]) for g in envs], with_expert=True)
+    while pool.in_flight:
+        (q,) = pool.wait(pool.in_flight)
+        batch = pool.collect([q])
+        assert batch.env_indices.tolist() == list(pool.group_env_range(q))
+        for row, g in enumerate(batch.env_indices.tolist()):
+            trace[g].append((batch.obs[row].tolist(), batch.rewards[row], bool(batch.terminated[row]),
+                             int(batch.episode_ids[row]), int(batch.prev_episode_ids[row]),
+                             batch.infos[row]["expert_action"]))
+        done[q] += 1
+        if done[q] < steps:
+            pool.submit_step(q, [toy_policy(o) for o in batch.obs], with_expert=True)
+    return trace
+
+
+def test_group_helpers_follow_the_actor_major_layout(ray_cluster, make_pool):
+    pool = make_pool(envs_per_actor=4, groups_per_actor=2)
+    assert (pool.num_groups, pool.envs_per_group, pool.groups_per_actor) == (4, 2, 2)
+    assert [list(pool.group_env_range(q)) for q in range(4)] == [[0, 1], [2, 3], [4, 5], [6, 7]]
+    assert [pool.group_actor(q) for q in range(4)] == [0, 0, 1, 1]
+    assert list(pool.actor_groups(1)) == [2, 3]
+
+
+def test_group_stepping_matches_whole_actor_stepping(ray_cluster, make_pool):
+    steps = 2 * HORIZON + 2  # crosses two autoresets
+    traces = {}
+    for groups in (1, 2, 4):
+        pool = make_pool(envs_per_actor=4, groups_per_actor=groups)
+        traces[groups, "step"] = rollout_with_step(pool, seed=11, steps=steps)
+        assert [t["step_calls"] for t in pool.timing()] == [steps] * 2  # step(): one call per actor
+        traces[groups, "double_buffered"] = rollout_double_buffered(pool, seed=11, steps=steps)
+        assert [t["step_calls"] for t in pool.timing()] == [steps + groups * steps] * 2  # then one per group
+        assert [t["steps"] for t in pool.timing()] == [2 * steps * 4] * 2
+        pool.close()
+    def relative_ids(trace):  # episode ids count on across resets: compare them from each rollout's start
+        return {g: [(*row[:3], row[3] - rows[0][4], row[4] - rows[0][4], row[5]) for row in rows]
+                for g, rows in trace.items()}
+
+    reference = relative_ids(traces[1, "step"])
+    assert all(len(rows) == steps for rows in reference.values())
+    assert {row[3] for rows in reference.values() for row in rows} == {0, 1, 2}  # autoresets happened
+    for key, trace in traces.items():
+        assert relative_ids(trace) == reference, key
+
+
+def test_killed_actor_with_two_groups_in_flight_loses_each_env_once(ray_cluster, make_pool):
+    pool = make_pool(envs_per_actor=4, groups_per_actor=2, max_restarts=2)
+    pool.reset(seed=0)
+    pool.step([0] * 8)
+    old_pids = pool.pids()
+    # Both groups of actor 0 in flight (group 0 running, group 1 queued behind it), actor 1's too.
+    for q in range(4):
+        pool.submit_step(q, [SLOW_ACTION if q < 2 else 0] * 2)
+    time.sleep(0.3)
+    os.kill(old_pids[0], signal.SIGKILL)
+
+    first = pool.collect([0])
+    assert [(e.env_index, e.actor_index) for e in first.lost_episodes] == [(0, 0), (1, 0)]
+    assert "died" in first.lost_episodes[0].reason
+    assert first.lost.all() and first.new_episode.all() and steps_of(first.obs) == [0, 0]
+    assert first.prev_episode_ids.tolist() == [0, 0] and first.episode_ids.tolist() == [1, 1]
+    assert pool.restarts == [1, 0]
+    # Group 1 was recovered with its actor: its slot holds its lost rows, ready at once, reported once.
+    assert pool.in_flight == [1, 2, 3] and pool.wait([1], timeout=0) == [1]
+    second = pool.collect([1])
+    assert [(e.env_index, e.actor_index) for e in second.lost_episodes] == [(2, 0), (3, 0)]
+    assert second.lost.all() and steps_of(second.obs) == [0, 0] and second.episode_ids.tolist() == [1, 1]
+    assert seeds_of(first.obs + second.obs) == [derive_seed(derive_seed(0, g), 2**31 - 1, 1) for g in range(4)]
+    other = pool.collect([2, 3])
+    assert not other.lost.any() and other.lost_episodes == [] and steps_of(other.obs) == [2] * 4
+
+    assert pool.restarts == [1, 0]  # recovered once, not once per group
+    new_pids = pool.pids()
+    assert new_pids[0] != old_pids[0] and new_pids[1] == old_pids[1]
+    assert ray.get(pool.actors[0].incarnation.remote()) == 1
+    batch = pool.step([0] * 8)  # stepping continues normally
+    assert steps_of(batch.obs) == [1, 1, 1, 1, 3, 3, 3, 3] and not batch.lost.any()
+    assert batch.episode_ids.tolist() == [1, 1, 1, 1, 0, 0, 0, 0] and not batch.new_episode.any()
+
+
+def test_group_that_finished_before_the_crash_is_still_reported_lost(ray_cluster, make_pool):
+    pool = make_pool(envs_per_actor=4, groups_per_actor=2, num_actors=1, max_restarts=2)
+    pool.reset(seed=0)
+    (pid,) = pool.pids()
+    fast = pool.submit_step(0, [0, 0])
+    pool.submit_step(1, [SLOW_ACTION] * 2)
+    ray.wait([fast])  # group 0 finished on the old process; group 1 is running
+    os.kill(pid, signal.SIGKILL)
+    # Its reply describes episodes that the recovery reset replaced, so it is discarded: all 4 lost once.
+    batch = pool.collect([0, 1])
+    assert [e.env_index for e in batch.lost_episodes] == [0, 1, 2, 3]
+    assert batch.lost.all() and steps_of(batch.obs) == [0] * 4 and batch.episode_ids.tolist() == [1] * 4
+    assert pool.restarts == [1] and pool.in_flight == []
+    assert steps_of(pool.step([0] * 4).obs) == [1] * 4
+
+
+@pytest.mark.parametrize("next_step", ["submit_step", "step"])
+def test_idle_group_of_a_crashed_actor_is_reported_lost_on_its_next_step(ray_cluster, make_pool, next_step):
+    pool = make_pool(envs_per_actor=4, groups_per_actor=2, num_actors=1, max_restarts=2)
+    pool.reset(seed=0)
+    pool.step([0] * 4)
+    (pid,) = pool.pids()
+    pool.submit_step(0, [SLOW_ACTION] * 2)  # group 1 has nothing in flight
+    time.sleep(0.3)
+    os.kill(pid, signal.SIGKILL)
+    first = pool.collect([0])
+    assert [e.env_index for e in first.lost_episodes] == [0, 1] and pool.restarts == [1]
+    # Group 1's envs were reset by the recovery: its next step is not executed, it reports the loss.
+    if next_step == "submit_step":
+        pool.submit_step(1, [0, 0], with_expert=True)
+        assert pool.wait([1], timeout=0) == [1]
+        second = pool.collect([1])
+    else:  # group 0 steps, group 1 reports its loss
+        both = pool.step([0] * 4, with_expert=True)
+        assert both.lost.tolist() == [False, False, True, True] and steps_of(both.obs[:2]) == [1, 1]
+        second = StepBatch(**{name: (value[2:] if name != "lost_episodes" else value)
+                              for name, value in vars(both).items()})
+    assert [e.env_index for e in second.lost_episodes] == [2, 3] and second.lost.all()
+    assert steps_of(second.obs) == [0, 0] and [info["expert_action"] for info in second.infos] == [0, 0]
+    assert second.prev_episode_ids.tolist() == [0, 0] and second.episode_ids.tolist() == [1, 1]
+    batch = pool.step([0] * 4)
+    assert not batch.lost.any() and pool.restarts == [1]
+    assert steps_of(batch.obs) == ([1] * 4 if next_step == "submit_step" else [2, 2, 1, 1])
+
+
+def test_second_crash_before_a_lost_group_is_collected_reports_it_once(ray_cluster, make_pool):
+    pool = make_pool(envs_per_actor=4, groups_per_actor=2, num_actors=1, max_restarts=3)
+    pool.reset(seed=0)
+    for _ in range(2):
+        pid = pool.pids()[0]
+        pool.submit_step(0, [SLOW_ACTION] * 2)
+        if 1 not in pool.in_flight:
+            pool.submit_step(1, [0, 0])
+        time.sleep(0.3)
+        os.kill(pid, signal.SIGKILL)
+        batch = pool.collect([0])
+        assert [e.env_index for e in batch.lost_episodes] == [0, 1]
+    assert pool.restarts == [2]
+    batch = pool.collect([1])  # lost in the first crash, reset again in the second: reported once
+    assert [e.env_index for e in batch.lost_episodes] == [2, 3] and steps_of(batch.obs) == [0, 0]
+    assert batch.prev_episode_ids.tolist() == [0, 0] and batch.episode_ids.tolist() == [1, 1]
+    assert seeds_of(batch.obs) == [derive_seed(derive_seed(0, g), 2**31 - 1, 1) for g in (2, 3)]
+    batch = pool.step([0] * 4)
+    assert steps_of(batch.obs) == [1] * 4 and batch.episode_ids.tolist() == [2, 2, 1, 1]
+
+
 # --- bad input ------------------------------------------------------------------------------------
 
 
 def test_wrong_number_of_actions_names_both_counts(ray_cluster, make_pool):
-    pool = make_pool()
+    pool = make_pool(envs_per_actor=4)  # 2 actors x 2 groups of 2 envs
     with pytest.raises(RuntimeError, match="reset"):
-        pool.step([0] * 4)
+        pool.step([0] * 8)
     pool.reset(seed=0)
-    with pytest.raises(ValueError, match="expected 4 actions .* got 3"):
+    with pytest.raises(ValueError, match="expected 8 actions .* got 3"):
         pool.step([0] * 3)
-    with pytest.raises(ValueError, match="expected 2 actions for actor 1 .* got 1"):
-        pool.submit_step(1, [0])
+    with pytest.raises(ValueError, match="expected 2 actions for group 3 \\(actor 1, envs 6..7\\), got 1"):
+        pool.submit_step(3, [0])
     pool.submit_step(0, [0, 0])
     with pytest.raises(RuntimeError, match="already has a step in flight"):
         pool.submit_step(0, [0, 0])
+    with pytest.raises(RuntimeError, match="steps in flight on groups \\[0\\]"):
+        pool.reset(seed=0)
+    with pytest.raises(RuntimeError, match="step\\(\\) with steps in flight on groups \\[0\\]"):
+        pool.step([0] * 8)
     assert steps_of(pool.collect([0]).obs) == [1, 1]
+
+
+def test_bad_group_index_is_a_clear_error(ray_cluster, make_pool):
+    pool = make_pool()  # 2 actors x 2 groups of 1 env
+    pool.reset(seed=0)
+    for bad in (4, -1, 1.0, True):
+        with pytest.raises(IndexError, match=r"group_index must be an int in \[0, 4\) \(2 actors x 2 groups\)"):
+            pool.submit_step(bad, [0])
+    with pytest.raises(IndexError, match="group_index"):
+        pool.collect([7])
+    with pytest.raises(IndexError, match="group_index"):
+        pool.group_env_range(4)
+    with pytest.raises(RuntimeError, match=r"no step in flight on groups \[2\]"):
+        pool.collect([2])
+    pool.submit_step(2, [0])
+    with pytest.raises(ValueError, match="distinct"):
+        pool.collect([2, 2])
+    with pytest.raises(ValueError, match="num_returns"):
+        pool.wait([2], num_returns=2)
+    assert pool.wait([2]) == [2] and pool.in_flight == [2]
+    batch = pool.collect([2])
+    assert batch.env_indices.tolist() == [2] and steps_of(batch.obs) == [1] and pool.in_flight == []
 
 
 @pytest.mark.parametrize(
@@ -322,6 +528,9 @@ def test_wrong_number_of_actions_names_both_counts(ray_cluster, make_pool):
     [
         ({"num_actors": 0}, "num_actors"),
         ({"envs_per_actor": 0}, "envs_per_actor"),
+        ({"groups_per_actor": 0}, "groups_per_actor"),
+        ({"groups_per_actor": 3}, "groups_per_actor"),  # more groups than envs (envs_per_actor=2)
+        ({"envs_per_actor": 6, "groups_per_actor": 4}, "groups_per_actor"),  # groups of unequal size
         ({"simulator_resource_per_actor": -1.0}, "simulator_resource_per_actor"),
         ({"simulator_resource_per_actor": 1.5}, "simulator_resource_per_actor"),
         ({"num_cpus_per_actor": -0.5}, "num_cpus_per_actor"),
@@ -354,6 +563,8 @@ def test_invalid_cluster_config_names_the_field(overrides, field):
 
 def test_configs_load_through_the_typed_loader():
     assert load_config(SimPoolConfig, overrides=["num_actors=4"]).num_actors == 4
+    assert load_config(SimPoolConfig, overrides=["envs_per_actor=3", "groups_per_actor=1"]).groups_per_actor == 1
+    SimPoolConfig(envs_per_actor=6, groups_per_actor=3).validate()
     cluster = load_config(ClusterConfig, overrides=["address=auto", "simulator_resource=accelerator_type:V100"])
     assert cluster.address == "auto" and cluster.local_resources == {"sim": 2.0, "learner": 1.0}
     with pytest.raises(ConfigError, match="num_actors"):
@@ -368,3 +579,19 @@ def test_host_rejects_steps_before_reset_and_bad_counts():
         host.reset([1])
     host.reset([1, 2])
     assert [int(obs[1]) for obs, *_ in host.step([0, 0])] == [1, 1]
+
+
+def test_host_steps_a_subset_of_its_envs():
+    host = SimulatorHost(make_env, [4, 5, 6, 7])  # in-process, no Ray
+    host.reset([1, 2, 3, 4])
+    assert [int(obs[2]) for obs, *_ in host.step([1, 2], envs=slice(2, 4))] == [6, 7]
+    assert [int(obs[2]) for obs, *_ in host.step([1], envs=(0,))] == [4]
+    assert [int(obs[1]) for obs, *_ in host.step([0] * 4)] == [2, 1, 2, 2]  # the others stayed untouched
+    assert host.expert_actions(envs=slice(0, 2)) == [2, 1]
+    assert host.timing()["steps"] == 7
+    with pytest.raises(ValueError, match="expected 2 actions .* got 1"):
+        host.step([0], envs=slice(0, 2))
+    with pytest.raises(IndexError, match="local env indices"):
+        host.step([0], envs=[4])
+    with pytest.raises(IndexError, match="local env indices"):
+        host.step([0, 0], envs=[1, 1])

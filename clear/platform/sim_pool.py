@@ -2,15 +2,20 @@
 
 Why: simulators (highway-env locally, CARLA at scale) run on their own nodes, selected by a Ray custom
 resource tag, while the learner runs elsewhere. Each ``SimulatorActor`` hosts K gymnasium envs so that
-one remote call steps K envs, amortising Ray's per-call cost (the target is <= 5% overhead over raw env
-stepping). ``SimulatorPool`` fans one call out to every actor, gathers the replies, and turns simulator
-crashes (segfaults, OOM kills, node loss, hangs) into typed ``LostEpisode`` events instead of hangs or
-opaque Ray errors.
+one remote call steps several envs, amortising Ray's per-call cost (the target is <= 5% overhead over raw
+env stepping). An actor's envs are split into ``groups_per_actor`` groups stepped by separate calls, so
+that an actor always has the next group's call queued while the driver handles the previous reply
+(double-buffering: half its simulators step while the other half waits for actions). ``SimulatorPool``
+fans calls out to every actor, gathers the replies, and turns simulator crashes (segfaults, OOM kills,
+node loss, hangs) into typed ``LostEpisode`` events instead of hangs or opaque Ray errors.
 
 Conventions (shared by ``SimulatorActor.step`` and ``SimulatorPool``):
 
 * Env indexing is actor-major: actor ``a`` hosts the global envs ``a*K .. a*K+K-1``; flat action and
   observation lists follow that order. ``env_factory(global_index)`` builds each env.
+* Groups: with G groups per actor and M = K/G, global group ``q = a*G + g`` is the envs ``q*M .. q*M+M-1``
+  (local envs ``g*M ..`` of actor ``a``). One step may be in flight per group; Ray runs an actor's calls
+  in submission order.
 * Autoreset is gymnasium's "same-step" mode: when a step ends an episode (terminated or truncated), the
   actor resets that env at once. ``reward``/``terminated``/``truncated`` are those of the final
   transition, ``obs`` is the *first observation of the next episode*, and ``info`` is the reset info
@@ -26,7 +31,9 @@ Conventions (shared by ``SimulatorActor.step`` and ``SimulatorPool``):
   Ray to restart it (``max_restarts``), resets its envs, and reports one ``LostEpisode`` per env; those
   rows have ``lost=True``, ``new_episode=True``, a fresh reset observation, reward 0 and no termination
   flags. The caller must drop the unfinished trajectory rather than splice it onto the new episode.
-  If the actor cannot come back, ``SimulatorUnavailable`` is raised.
+  The actor is recovered once however many of its groups had calls in flight, and each of its envs is
+  reported lost exactly once, in the batch of its own group (``SimulatorPool`` docstring has the
+  details). If the actor cannot come back, ``SimulatorUnavailable`` is raised.
 
 Observations travel as numpy arrays (or dicts of them): Ray deserialises large arrays zero-copy, so they
 arrive read-only; copy before writing into them.
@@ -51,6 +58,9 @@ log = logging.getLogger(__name__)
 
 EnvFactory = Callable[[int], gym.Env]
 """Picklable callable building one env from its global index (use the index for seeding / ports)."""
+
+EnvSlots = slice | Sequence[int] | None
+"""Local envs of one ``SimulatorHost`` (a slice or local indices); None means all of them."""
 
 # Spawn-key branch for the seeds of episodes that replace lost ones, kept apart from autoreset seeds.
 _RECOVERY_STREAM = 2**31 - 1
@@ -148,6 +158,8 @@ class SimulatorHost:
         self._needs_reset = True  # a fresh process has never been reset
         self._started = time.monotonic()
         self._env_seconds = 0.0
+        self._step_call_seconds = 0.0  # inside step() calls: env time plus expert and autoreset bookkeeping
+        self._step_calls = 0
         self._steps = 0
         self._resets = 0
 
@@ -164,16 +176,22 @@ class SimulatorHost:
         self._needs_reset = False
         return results
 
-    def step(self, actions: Sequence[Any], with_expert: bool = False) -> list[tuple[Any, float, bool, bool, dict]]:
-        """Step every env once (autoresetting finished ones; see module docstring).
+    def step(
+        self, actions: Sequence[Any], with_expert: bool = False, envs: EnvSlots = None
+    ) -> list[tuple[Any, float, bool, bool, dict]]:
+        """Step the hosted envs once (autoresetting finished ones; see module docstring).
 
-        With ``with_expert`` each info also carries ``expert_action`` for the returned observation,
-        saving a second round trip when collecting expert labels.
+        ``envs`` picks the local envs to step (a slice or a sequence of local indices; None: all), with
+        one action each in that order; the other envs stay untouched. With ``with_expert`` each info
+        also carries ``expert_action`` for the returned observation, saving a second round trip when
+        collecting expert labels.
         """
-        self._check_count(actions, "actions")
+        call_started = time.perf_counter()
+        slots = self._slots(envs)
+        self._check_count(actions, "actions", len(slots))
         self._require_reset("step")
         results = []
-        for k, action in enumerate(actions):
+        for k, action in zip(slots, actions):
             started = time.perf_counter()
             obs, reward, terminated, truncated, info = self._envs[k].step(action)
             self._env_seconds += time.perf_counter() - started
@@ -188,12 +206,14 @@ class SimulatorHost:
                 info = dict(info)
                 info["expert_action"] = self._expert_action(k)
             results.append((obs, float(reward), bool(terminated), bool(truncated), info))
+        self._step_calls += 1
+        self._step_call_seconds += time.perf_counter() - call_started
         return results
 
-    def expert_actions(self) -> list[Any]:
-        """The expert's action for each env's current observation."""
+    def expert_actions(self, envs: EnvSlots = None) -> list[Any]:
+        """The expert's action for the current observation of each env in ``envs`` (None: all)."""
         self._require_reset("expert_actions")
-        return [self._expert_action(k) for k in range(len(self._envs))]
+        return [self._expert_action(k) for k in self._slots(envs)]
 
     def render(self) -> list[np.ndarray]:
         """One rendered frame per env (the envs must be built with an rgb_array render mode)."""
@@ -219,9 +239,15 @@ class SimulatorHost:
         return int(context.was_current_actor_reconstructed)  # fallback: only knows "restarted or not"
 
     def timing(self) -> dict[str, float]:
-        """Cumulative env time, so callers can compute simulator utilisation (env_seconds / uptime_s)."""
+        """Cumulative env time, so callers can compute simulator utilisation (env_seconds / uptime_s).
+
+        ``step_call_seconds`` is the time inside ``step()`` calls (``step_calls`` of them); the rest of
+        ``uptime_s`` is spent outside them (Ray's per-call work, or idle waiting for the next call).
+        """
         return {
             "env_seconds": self._env_seconds,
+            "step_call_seconds": self._step_call_seconds,
+            "step_calls": self._step_calls,
             "steps": self._steps,
             "resets": self._resets,
             "uptime_s": time.monotonic() - self._started,
@@ -247,9 +273,22 @@ class SimulatorHost:
             )
         return expert()
 
-    def _check_count(self, values: Sequence[Any], what: str) -> None:
-        if len(values) != len(self._envs):
-            raise ValueError(f"expected {len(self._envs)} {what} (one per hosted env), got {len(values)}")
+    def _slots(self, envs: EnvSlots) -> Sequence[int]:
+        k = len(self._envs)
+        if envs is None:
+            return range(k)
+        if isinstance(envs, slice):
+            return range(*envs.indices(k))
+        slots = [int(e) for e in envs]
+        if any(not 0 <= e < k for e in slots) or len(set(slots)) != len(slots):
+            raise IndexError(f"envs must be distinct local env indices in [0, {k}), got {list(envs)}")
+        return slots
+
+    def _check_count(self, values: Sequence[Any], what: str, expected: int | None = None) -> None:
+        which = "hosted" if expected is None else "selected"
+        expected = len(self._envs) if expected is None else expected
+        if len(values) != expected:
+            raise ValueError(f"expected {expected} {what} (one per {which} env), got {len(values)}")
 
     def _require_reset(self, method: str) -> None:
         if self._needs_reset:
@@ -286,8 +325,11 @@ class SimPoolConfig:
 
     # Number of simulator actors (processes).
     num_actors: int = 1
-    # Envs hosted by each actor and stepped in one remote call.
+    # Envs hosted by each actor.
     envs_per_actor: int = 2
+    # Contiguous groups an actor's envs are split into, each stepped by its own remote call, so that one
+    # group steps while the driver handles the other's reply (1: one call steps all of an actor's envs).
+    groups_per_actor: int = 2
     # Amount of the simulator resource tag each actor requires (pins actors to simulator nodes).
     simulator_resource_per_actor: float = 1.0
     # CPUs reserved per actor.
@@ -301,9 +343,14 @@ class SimPoolConfig:
 
     def validate(self) -> None:
         """Raise ``ConfigError`` (a ``ValueError``) naming the first bad field."""
-        for name in ("num_actors", "envs_per_actor"):
+        for name in ("num_actors", "envs_per_actor", "groups_per_actor"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"SimPoolConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.groups_per_actor > self.envs_per_actor or self.envs_per_actor % self.groups_per_actor:
+            raise ConfigError(
+                f"SimPoolConfig.groups_per_actor must divide envs_per_actor={self.envs_per_actor} (at most one "
+                f"group per env), got {self.groups_per_actor}; use groups_per_actor=1 for one call per actor"
+            )
         for name in ("simulator_resource_per_actor", "num_cpus_per_actor"):
             value = getattr(self, name)
             if value < 0:
@@ -326,11 +373,53 @@ class _Failure:
     hung: bool = False
 
 
+@dataclass
+class _Lost:
+    """A group's envs after their actor was recovered: reset replies waiting to be reported as lost rows."""
+
+    actor_index: int
+    reason: str
+    replies: list[tuple[Any, dict]]  # (obs, info) of each env's replacement episode
+    prev_episode_ids: list[int]  # the episodes the caller last saw (the lost ones)
+    episode_ids: list[int]  # the replacement episodes
+    with_expert: bool = False  # infos already carry expert_action
+
+
+@dataclass
+class _Call:
+    """A group's step in flight: the Ray reply to come, or (``lost``) the lost rows that replace it."""
+
+    ref: ray.ObjectRef | None
+    with_expert: bool
+    lost: _Lost | None = None
+    # This group's rows in the reply when one call stepped all groups of the actor (``step``).
+    part: slice | None = None
+
+
 class SimulatorPool:
     """``num_actors`` simulator actors x ``envs_per_actor`` envs, stepped in parallel with crash recovery.
 
-    ``step`` is ``submit_step`` on every actor followed by ``collect``; a learner that double-buffers
-    can call those two directly on halves of the actors. See the module docstring for conventions.
+    Each actor's envs form ``groups_per_actor`` contiguous groups; a group is the unit of one remote
+    call. Global group ``q = actor * groups_per_actor + g`` holds the global envs ``group_env_range(q)``.
+    ``step`` steps every env and waits (one call per actor: nothing to overlap). A double-buffering
+    driver calls ``submit_step(q, ...)`` / ``wait`` / ``collect([q])`` per group instead: since Ray runs
+    an actor's calls in submission order, the actor steps group g+1 while the driver handles group g's
+    reply, and the resubmitted group g queues behind it, so the actor never idles between calls.
+
+    Crash semantics with several groups per actor (see also the module docstring):
+
+    * One step may be in flight per group. When any group's call fails (actor died, restarted or hung),
+      the pool first settles every other call in flight on that actor (each one failed, or finished on
+      the dead process, describing episodes that are gone; the replies are discarded), then recovers the
+      actor once (one restart count, one reset of all its envs) and marks every env of the actor lost.
+    * Each env is reported lost exactly once, in the batch of its own group: the collect that noticed
+      the failure returns the lost rows of the groups it was asked for; another group of the actor with
+      a call in flight keeps its slot, now holding its lost rows, which the caller's ``collect`` of that
+      group returns (``wait`` reports it ready at once); a group with no call in flight (already
+      collected) gets its lost rows on its next ``submit_step``, whose actions are not executed (the
+      episode they were meant for is gone) and whose ``collect`` returns the lost rows.
+    * If the actor fails again before a group's lost rows were collected, that group's envs are reset
+      again and still reported lost once (same replacement episode id and seed, fresh observation).
     """
 
     def __init__(self, config: SimPoolConfig, env_factory: EnvFactory, simulator_resource: str = "sim"):
@@ -349,7 +438,10 @@ class SimulatorPool:
             max_task_retries=0,  # a step must never be silently replayed on a restarted simulator
         )
         self._actors = [actor_class.remote(env_factory, list(self.env_range(a))) for a in range(config.num_actors)]
-        self._pending: dict[int, ray.ObjectRef] = {}
+        m = self.envs_per_group
+        self._group_slots = [slice(g * m, (g + 1) * m) for g in range(config.groups_per_actor)]  # local envs
+        self._pending: dict[int, _Call] = {}  # group -> its step in flight
+        self._lost_idle: dict[int, _Lost] = {}  # group with no call in flight whose envs were reset by a recovery
         self._episode_ids = np.full(self.num_envs, -1, dtype=np.int64)  # 0 after the first reset
         self._roots: list[int | None] = [None] * self.num_envs  # per-env seed from the last reset()
         self._restarts = [0] * config.num_actors
@@ -372,8 +464,20 @@ class SimulatorPool:
         return self.config.envs_per_actor
 
     @property
+    def groups_per_actor(self) -> int:
+        return self.config.groups_per_actor
+
+    @property
+    def envs_per_group(self) -> int:
+        return self.config.envs_per_actor // self.config.groups_per_actor
+
+    @property
     def num_envs(self) -> int:
         return self.config.num_actors * self.config.envs_per_actor
+
+    @property
+    def num_groups(self) -> int:
+        return self.config.num_actors * self.config.groups_per_actor
 
     @property
     def actors(self) -> list[Any]:
@@ -385,6 +489,11 @@ class SimulatorPool:
         """Crashes / hangs the pool has recovered from, per actor."""
         return list(self._restarts)
 
+    @property
+    def in_flight(self) -> list[int]:
+        """Groups with a step submitted and not yet collected."""
+        return sorted(self._pending)
+
     def env_range(self, actor_index: int) -> range:
         """Global indices of the envs hosted by ``actor_index``."""
         k = self.config.envs_per_actor
@@ -393,13 +502,30 @@ class SimulatorPool:
     def actor_of(self, env_index: int) -> int:
         return env_index // self.config.envs_per_actor
 
+    def group_env_range(self, group_index: int) -> range:
+        """Global indices of the envs of group ``group_index`` (contiguous, actor-major)."""
+        self._check_group_index(group_index)
+        m = self.envs_per_group
+        return range(group_index * m, (group_index + 1) * m)
+
+    def group_actor(self, group_index: int) -> int:
+        """The actor hosting group ``group_index``."""
+        self._check_group_index(group_index)
+        return group_index // self.config.groups_per_actor
+
+    def actor_groups(self, actor_index: int) -> range:
+        """Global indices of the groups of ``actor_index``."""
+        self._check_actor_index(actor_index)
+        g = self.config.groups_per_actor
+        return range(actor_index * g, (actor_index + 1) * g)
+
     # --- stepping ----------------------------------------------------------------------------------
 
     def reset(self, seed: int | None = None, return_info: bool = False) -> list[Any] | tuple[list[Any], list[dict]]:
         """Reset all envs (env g gets ``derive_seed(seed, g)``); every env starts a new episode."""
         self._require_open()
         if self._pending:
-            raise RuntimeError(f"reset() with steps in flight on actors {sorted(self._pending)}; collect() them first")
+            raise RuntimeError(f"reset() with steps in flight on groups {self.in_flight}; collect() them first")
         if seed is not None and seed < 0:
             raise ValueError(f"seed must be None or >= 0, got {seed}")
         self._roots = [derive_seed(seed, g) for g in range(self.num_envs)]
@@ -409,60 +535,131 @@ class SimulatorPool:
         for a, reply in enumerate(self._gather(refs, self.config.restart_timeout_s)):
             if isinstance(reply, _Failure):
                 # Nothing was in flight, so nothing is lost: restart and reset with the requested seeds.
+                if reply.hung:
+                    self._kill_for_restart(a)
                 reply = self._recover(a, self._actor_slice(self._roots, a), reply)
             for env_obs, info in reply:
                 obs.append(env_obs)
                 infos.append(info)
+        self._lost_idle.clear()  # every episode starts afresh, lost or not
         self._episode_ids += 1
         self._was_reset = True
         return (obs, infos) if return_info else obs
 
     def step(self, actions: Sequence[Any], with_expert: bool = False) -> StepBatch:
-        """Step every env once with ``actions`` (flat, actor-major); one remote call per actor."""
+        """Step every env once with ``actions`` (flat, actor-major) and wait for all of them.
+
+        A synchronous step has nothing to overlap, so it sends one call per actor for all its groups
+        (one Ray round trip instead of ``groups_per_actor``); rows, crash handling and lost-episode
+        reporting are exactly those of submitting and collecting every group.
+        """
+        self._require_open()
+        if not self._was_reset:
+            raise RuntimeError("call reset() before stepping the pool")
         if len(actions) != self.num_envs:
             raise ValueError(
                 f"expected {self.num_envs} actions (one per env: {self.num_actors} actors x "
                 f"{self.envs_per_actor} envs), got {len(actions)}"
             )
+        busy = [q for q in range(self.num_groups) if q in self._pending]
+        if busy:
+            raise RuntimeError(f"step() with steps in flight on groups {busy}; collect() them first")
+        m = self.envs_per_group
         for a in range(self.num_actors):
-            self.submit_step(a, self._actor_slice(actions, a), with_expert=with_expert)
-        return self.collect(range(self.num_actors))
+            groups = self.actor_groups(a)
+            if any(q in self._lost_idle for q in groups):  # lost rows to report: per group (no step for those)
+                for q in groups:
+                    self.submit_step(q, actions[q * m : (q + 1) * m], with_expert=with_expert)
+                continue
+            ref = self._actors[a].step.remote(self._actor_slice(actions, a), with_expert)
+            for q in groups:
+                self._pending[q] = _Call(ref, with_expert, part=self._group_slots[q - groups.start])
+        return self.collect(range(self.num_groups))
 
-    def submit_step(self, actor_index: int, actions: Sequence[Any], with_expert: bool = False) -> ray.ObjectRef:
-        """Start one step on one actor without waiting; ``collect`` fetches it."""
+    def submit_step(self, group_index: int, actions: Sequence[Any], with_expert: bool = False) -> ray.ObjectRef:
+        """Start one step of group ``group_index`` (one action per env of ``group_env_range``), no waiting.
+
+        ``collect`` fetches it; ``wait`` tells which groups are ready. The returned ref is only for
+        ``ray.wait`` (it is a ready placeholder when the group's envs were lost: see the class docstring).
+        With ``groups_per_actor=1`` a group is an actor, as in the pool's earlier per-actor API.
+        """
         self._require_open()
         if not self._was_reset:
             raise RuntimeError("call reset() before stepping the pool")
-        self._check_actor_index(actor_index)
-        if actor_index in self._pending:
-            raise RuntimeError(f"actor {actor_index} already has a step in flight; collect() it first")
-        if len(actions) != self.envs_per_actor:
+        self._check_group_index(group_index)
+        if group_index in self._pending:
+            raise RuntimeError(f"group {group_index} already has a step in flight; collect() it first")
+        m = self.envs_per_group
+        if len(actions) != m:
             raise ValueError(
-                f"expected {self.envs_per_actor} actions for actor {actor_index} (one per hosted env), got {len(actions)}"
+                f"expected {m} actions for group {group_index} (actor {self.group_actor(group_index)}, envs "
+                f"{self.group_env_range(group_index).start}..{self.group_env_range(group_index).stop - 1}), "
+                f"got {len(actions)}"
             )
-        ref = self._actors[actor_index].step.remote(actions, with_expert)
-        self._pending[actor_index] = ref
+        actor_index, g = divmod(group_index, self.config.groups_per_actor)
+        lost = self._lost_idle.get(group_index)
+        if lost is not None:  # its episodes were reset by a recovery: report the loss instead of stepping
+            if with_expert and not lost.with_expert:
+                self._attach_experts(lost, actor_index, self._group_slots[g])
+            self._pending[group_index] = _Call(None, with_expert, self._lost_idle.pop(group_index))
+            return ray.put(None)
+        ref = self._actors[actor_index].step.remote(actions, with_expert, self._group_slots[g])
+        self._pending[group_index] = _Call(ref, with_expert)
         return ref
 
-    def collect(self, actor_indices: Sequence[int]) -> StepBatch:
-        """Wait for the in-flight steps of ``actor_indices`` and return their rows in that order.
+    def wait(self, group_indices: Sequence[int], num_returns: int = 1, timeout: float | None = None) -> list[int]:
+        """Block until ``num_returns`` of the given in-flight groups can be collected; return those ready.
 
-        Crashed or hung actors are restarted and reported as lost episodes; raises
-        ``SimulatorUnavailable`` if one cannot come back (the other replies of this call are dropped).
+        Like ``ray.wait``: at most ``num_returns`` groups, in the given order; fewer after ``timeout``.
         """
-        actor_indices = [int(a) for a in actor_indices]
-        missing = [a for a in actor_indices if a not in self._pending]
-        if missing:
-            raise RuntimeError(f"no step in flight on actors {missing}; submit_step() first")
-        refs = [self._pending.pop(a) for a in actor_indices]
-        replies = self._gather(refs, self.config.step_timeout_s)
-        rows = _Rows()
-        for a, reply in zip(actor_indices, replies):
-            if isinstance(reply, _Failure):
-                self._add_lost_rows(rows, a, reply)
-            else:
-                self._add_step_rows(rows, a, reply)
-        return rows.to_batch()
+        groups = self._check_in_flight(group_indices)
+        if not 1 <= num_returns <= len(groups):
+            raise ValueError(f"num_returns must be in [1, {len(groups)}], got {num_returns}")
+        ready = {q for q in groups if self._pending[q].lost is not None}
+        live: dict[ray.ObjectRef, list[int]] = {}  # one call may carry several groups (see step)
+        for q in groups:
+            if q not in ready:
+                live.setdefault(self._pending[q].ref, []).append(q)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while live and len(ready) < num_returns:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            done, _ = ray.wait(list(live), num_returns=1, timeout=remaining)
+            if not done:
+                break
+            for ref in done:
+                ready.update(live.pop(ref))
+        return [q for q in groups if q in ready][:num_returns]
+
+    def collect(self, group_indices: Sequence[int]) -> StepBatch:
+        """Wait for the in-flight steps of ``group_indices`` and return their rows in that order.
+
+        Crashed or hung actors are restarted and their envs reported as lost episodes (see the class
+        docstring for several groups per actor); raises ``SimulatorUnavailable`` if one cannot come
+        back (the other replies of this call are dropped).
+        """
+        groups = self._check_in_flight(group_indices)
+        try:
+            live = [q for q in groups if self._pending[q].lost is None]
+            refs = list(dict.fromkeys(self._pending[q].ref for q in live))  # one call may carry several groups
+            by_ref = dict(zip(refs, self._gather(refs, self.config.step_timeout_s)))
+            replies = {}
+            for q in live:
+                reply, part = by_ref[self._pending[q].ref], self._pending[q].part
+                replies[q] = reply[part] if part is not None and not isinstance(reply, _Failure) else reply
+            for q in live:
+                if isinstance(replies[q], _Failure) and self._pending[q].lost is None:  # once per actor
+                    self._lose_actor(self.group_actor(q), replies[q], settled=replies)
+            rows = _Rows()
+            for q in groups:
+                call = self._pending[q]
+                if call.lost is not None:
+                    self._add_lost_rows(rows, q, call.lost)
+                else:
+                    self._add_step_rows(rows, q, replies[q])
+            return rows.to_batch()
+        finally:
+            for q in groups:
+                self._pending.pop(q, None)
 
     # --- other batched calls -----------------------------------------------------------------------
 
@@ -496,6 +693,7 @@ class SimulatorPool:
             return
         self._closed = True
         self._pending.clear()
+        self._lost_idle.clear()
         for actor in self._actors:
             try:
                 ray.kill(actor, no_restart=True)
@@ -531,6 +729,8 @@ class SimulatorPool:
 
     def _gather(self, refs: list[ray.ObjectRef], timeout_s: float) -> list[Any]:
         """Fetch all replies; each one is the result or a ``_Failure``. Other errors propagate."""
+        if not refs:
+            return []
         deadline = time.monotonic() + timeout_s
         try:
             return ray.get(refs, timeout=timeout_s)  # common case: one call, no per-reply overhead
@@ -552,31 +752,85 @@ class SimulatorPool:
                 replies.append(_Failure(f"actor died: {type(error).__name__}: {str(error).splitlines()[0]}"))
         return replies
 
-    def _add_step_rows(self, rows: _Rows, actor_index: int, reply: list[tuple]) -> None:
-        for g, (obs, reward, terminated, truncated, info) in zip(self.env_range(actor_index), reply):
+    def _add_step_rows(self, rows: _Rows, group_index: int, reply: list[tuple]) -> None:
+        for g, (obs, reward, terminated, truncated, info) in zip(self.group_env_range(group_index), reply):
             prev = self._episode_ids[g]
             if terminated or truncated:
                 self._episode_ids[g] += 1
             rows.add(g, obs, reward, terminated, truncated, info, False, self._episode_ids[g], prev)
 
-    def _add_lost_rows(self, rows: _Rows, actor_index: int, failure: _Failure) -> None:
-        envs = self.env_range(actor_index)
+    def _add_lost_rows(self, rows: _Rows, group_index: int, lost: _Lost) -> None:
+        envs = self.group_env_range(group_index)
+        for g, (obs, info), prev, new in zip(envs, lost.replies, lost.prev_episode_ids, lost.episode_ids):
+            rows.add(g, obs, 0.0, False, False, info, True, new, prev)
+            rows.lost_episodes.append(LostEpisode(env_index=g, actor_index=lost.actor_index, reason=lost.reason))
+
+    def _lose_actor(self, actor_index: int, failure: _Failure, settled: dict[int, Any]) -> None:
+        """Recover a failed actor once and turn every one of its groups into lost rows.
+
+        ``settled``: groups whose replies this collect already has (their results are discarded too).
+        """
         log.warning("simulator actor %d lost its episodes (%s); restarting it", actor_index, failure.reason)
+        if failure.hung:
+            self._kill_for_restart(actor_index)
+        groups = list(self.actor_groups(actor_index))
+        calls = {q: self._pending[q] for q in groups if q in self._pending}
+        # Settle the actor's other calls before resetting it, so that none can still run afterwards on
+        # the reset envs: each one failed with the process, or finished on it before the crash.
+        unsettled = list(dict.fromkeys(c.ref for q, c in calls.items() if c.lost is None and q not in settled))
+        if unsettled:
+            _, stuck = ray.wait(unsettled, num_returns=len(unsettled), timeout=self.config.step_timeout_s)
+            for ref in stuck:  # cannot happen once the process is gone; never let one run later
+                ray.cancel(ref, force=False)
+        # Groups whose earlier loss was not reported yet keep their replacement episode (id and seed).
+        undelivered: dict[int, _Lost] = {q: c.lost for q, c in calls.items() if c.lost is not None}
+        undelivered.update({q: self._lost_idle[q] for q in groups if q in self._lost_idle})
+        m = self.envs_per_group
+        prev_ids: dict[int, list[int]] = {}
+        for q in groups:
+            envs = self.group_env_range(q)
+            if q in undelivered:
+                prev_ids[q] = undelivered[q].prev_episode_ids
+            else:
+                prev_ids[q] = [int(self._episode_ids[g]) for g in envs]
+                self._episode_ids[envs.start : envs.stop] += 1
+        envs = self.env_range(actor_index)
         # A fresh, deterministic seed per replacement episode, distinct from every autoreset seed.
-        seeds = [derive_seed(self._roots[g], _RECOVERY_STREAM, self._episode_ids[g] + 1) for g in envs]
-        reply = self._recover(actor_index, seeds, failure)
-        for g, (obs, info) in zip(envs, reply):
-            prev = self._episode_ids[g]
-            self._episode_ids[g] += 1
-            rows.add(g, obs, 0.0, False, False, info, True, self._episode_ids[g], prev)
-            rows.lost_episodes.append(LostEpisode(env_index=g, actor_index=actor_index, reason=failure.reason))
+        seeds = [derive_seed(self._roots[g], _RECOVERY_STREAM, int(self._episode_ids[g])) for g in envs]
+        replies = self._recover(actor_index, seeds, failure)
+        for g_local, q in enumerate(groups):
+            reason = undelivered[q].reason if q in undelivered else failure.reason
+            lost = _Lost(actor_index, reason, replies[g_local * m : (g_local + 1) * m], prev_ids[q],
+                         [int(i) for i in self._episode_ids[q * m : (q + 1) * m]])
+            if q in calls:
+                calls[q].ref, calls[q].lost = None, lost
+            else:
+                self._lost_idle[q] = lost
+        # The caller feeds expert actions back every step: lost rows of with_expert calls need them too.
+        expert_groups = [q for q, c in calls.items() if c.with_expert]
+        if expert_groups:
+            experts = ray.get(self._actors[actor_index].expert_actions.remote(), timeout=self.config.step_timeout_s)
+            for q in expert_groups:
+                g_local = q - groups[0]
+                calls[q].lost.replies = [
+                    (obs, {**info, "expert_action": e})
+                    for (obs, info), e in zip(calls[q].lost.replies, experts[g_local * m : (g_local + 1) * m])
+                ]
+                calls[q].lost.with_expert = True
+
+    def _attach_experts(self, lost: _Lost, actor_index: int, slots: slice) -> None:
+        experts = ray.get(self._actors[actor_index].expert_actions.remote(slots), timeout=self.config.step_timeout_s)
+        lost.replies = [(obs, {**info, "expert_action": e}) for (obs, info), e in zip(lost.replies, experts)]
+        lost.with_expert = True
+
+    def _kill_for_restart(self, actor_index: int) -> None:
+        """Kill a hung actor so that Ray restarts it (counts against max_restarts)."""
+        ray.kill(self._actors[actor_index], no_restart=False)
 
     def _recover(self, actor_index: int, seeds: list[int | None], failure: _Failure) -> list[tuple[Any, dict]]:
         """Wait for Ray to restart the actor, then reset its envs with ``seeds``; return the reset replies."""
         actor = self._actors[actor_index]
         self._restarts[actor_index] += 1
-        if failure.hung:
-            ray.kill(actor, no_restart=False)  # Ray restarts it (counts against max_restarts)
         timeout_s = self.config.restart_timeout_s
         deadline = time.monotonic() + timeout_s
         last_error: BaseException | None = None
@@ -626,6 +880,27 @@ class SimulatorPool:
     def _check_actor_index(self, actor_index: int) -> None:
         if not 0 <= actor_index < self.num_actors:
             raise IndexError(f"actor_index must be in [0, {self.num_actors}), got {actor_index}")
+
+    def _check_group_index(self, group_index: int) -> None:
+        if isinstance(group_index, bool) or not isinstance(group_index, (int, np.integer)) or not (
+            0 <= group_index < self.num_groups
+        ):
+            raise IndexError(
+                f"group_index must be an int in [0, {self.num_groups}) ({self.num_actors} actors x "
+                f"{self.groups_per_actor} groups), got {group_index!r}"
+            )
+
+    def _check_in_flight(self, group_indices: Sequence[int]) -> list[int]:
+        groups = list(group_indices)
+        for q in groups:
+            self._check_group_index(q)
+        groups = [int(q) for q in groups]
+        if len(set(groups)) != len(groups):
+            raise ValueError(f"group indices must be distinct, got {groups}")
+        missing = [q for q in groups if q not in self._pending]
+        if missing:
+            raise RuntimeError(f"no step in flight on groups {missing}; submit_step() first")
+        return groups
 
     def _require_open(self) -> None:
         if self._closed:
