@@ -27,8 +27,8 @@ import time
 import numpy as np
 import torch
 
-from clear.envs.drive_env import COMMANDS
 from clear.models.lora import parameter_counts
+from clear.models.synthetic import synthetic_observation
 from clear.models.tokenizer import train_tokenizer
 from clear.models.vla import VLAConfig, build_vla, internvl3_1b_backbone_config, vla_loss
 
@@ -37,16 +37,7 @@ ANSWERS = ["Keep the lane and hold speed.", "Slow down, the car ahead brakes.", 
 
 
 def observation(rng: np.random.Generator, index: int) -> dict:
-    speed, command = float(rng.uniform(0, 30)), index % len(COMMANDS)
-    return {
-        "image": rng.integers(0, 256, (64, 128, 3), dtype=np.uint8),
-        "speed": np.array([speed], dtype=np.float32),
-        "target_points": np.array([[20.0, rng.normal() * 3], [50.0, rng.normal() * 8]], dtype=np.float32),
-        "command": command,
-        "speed_limit": np.array([25.0], dtype=np.float32),
-        "prompt": (f"Current speed: {speed:.1f} m/s. Speed limit: 90 km/h. Command: {COMMANDS[command]}. "
-                   "What should the ego vehicle do next?"),
-    }
+    return synthetic_observation(rng, index)
 
 
 def rate(fn, samples: int, rounds: int, min_seconds: float = 0.5) -> float:

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from clear.config import ConfigError, load_config
-from clear.envs.drive_env import COMMANDS
 from clear.models.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
 from clear.models.lora import parameter_counts
+from clear.models.synthetic import synthetic_observation
 from clear.models.tokenizer import special_token_ids, tokenizer_from_json, tokenizer_to_json, train_tokenizer
 from clear.models.vla import (
     DrivingVLA,
@@ -28,17 +28,7 @@ ANSWERS = ["Keep the lane and hold speed.", "Slow down, the car ahead brakes.", 
 
 
 def fake_observation(rng: np.random.Generator, index: int, speed: float | None = None) -> dict:
-    speed = float(rng.uniform(0, 30)) if speed is None else speed
-    command = index % len(COMMANDS)
-    return {
-        "image": rng.integers(0, 256, (64, 128, 3), dtype=np.uint8),
-        "speed": np.array([speed], dtype=np.float32),
-        "target_points": np.array([[20.0, rng.normal() * 3], [50.0, rng.normal() * 8]], dtype=np.float32),
-        "command": command,
-        "speed_limit": np.array([25.0], dtype=np.float32),
-        "prompt": (f"Current speed: {speed:.1f} m/s. Speed limit: 90 km/h. Command: {COMMANDS[command]}. "
-                   "What should the ego vehicle do next?"),
-    }
+    return synthetic_observation(rng, index, speed)
 
 
 def fake_labels(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
