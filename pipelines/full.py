@@ -37,8 +37,8 @@ class FullConfig:
         # One cluster and one MLflow store for the whole pipeline; pretrain reads what prep wrote.
         self.prep.cluster = self.pretrain.cluster = self.cluster
         self.pretrain.tracking = self.tracking
-        self.pretrain.data_dir = self.prep.output_dir
         self.prep.validate()
+        self.pretrain.data_dir = self.prep.output_dir
         self.pretrain.validate()
 
 

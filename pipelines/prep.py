@@ -61,6 +61,8 @@ class PrepConfig:
                 raise ConfigError(f"config key '{key}': must be >= 1")
         self.env = make_env_config(self.env)
         self.cluster.validate()
+        # Ray tasks do not run in the driver's working directory: shards must get absolute paths.
+        self.output_dir = str(Path(self.output_dir).resolve())
 
 
 def split_routes(config: PrepConfig) -> dict[str, list[int]]:

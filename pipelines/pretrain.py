@@ -28,7 +28,7 @@ from clear.data.shards import Sample, load_split, load_tokenizer_json, read_mani
 from clear.envs.open_loop import open_loop_metrics
 from clear.models.vla import VLAConfig
 from clear.platform import ClusterConfig, connect, shutdown
-from clear.platform.tracking import Tracker, TrackingConfig
+from clear.platform.tracking import Tracker, TrackingConfig, resolve_tracking_uri
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "pretrain.yaml"
 CHECKPOINT_FILE = "vla.pt"
@@ -72,6 +72,12 @@ class PretrainConfig:
                 raise ConfigError(f"config key '{key}': must be >= 1")
         self.model.validate()
         self.cluster.validate()
+        # Ray Train workers do not run in the driver's working directory: relative paths are
+        # resolved here, against the directory the job was started from.
+        self.data_dir = str(Path(self.data_dir).resolve())
+        self.output_dir = str(Path(self.output_dir).resolve())
+        self.tracking.tracking_uri = resolve_tracking_uri(self.tracking.tracking_uri)
+        self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
 
 
 # -- data -------------------------------------------------------------------------------------------

@@ -32,16 +32,19 @@ def test_sim_demo_rejects_a_bad_key_before_starting_ray(tmp_path):
 
 
 def test_full_pipeline_runs_prep_then_pretrain(tmp_path):
+    # The default output paths and MLflow store are relative (as in `make run`): Ray tasks and Ray
+    # Train workers run elsewhere, so this checks they all land under the job's working directory.
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "pipelines/full.py"), f"prep.output_dir={tmp_path / 'data'}", "prep.num_routes=2",
-         "prep.max_steps_per_route=30", f"pretrain.output_dir={tmp_path / 'pretrain'}", "pretrain.epochs=1",
-         f"tracking.tracking_uri=sqlite:///{tmp_path / 'mlflow.db'}", f"tracking.artifact_root={tmp_path / 'art'}"],
+        [sys.executable, str(ROOT / "pipelines/full.py"), "prep.num_routes=2", "prep.max_steps_per_route=30",
+         "pretrain.epochs=1"],
         cwd=tmp_path, capture_output=True, text=True, timeout=600,
         env={**__import__("os").environ, "RAY_AUTH_MODE": "disabled", "SDL_VIDEODRIVER": "dummy"},
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout[proc.stdout.index("{"):])
+    assert Path(summary["pretrain_checkpoint"]) == tmp_path / "runs" / "pretrain" / "vla.pt"
     assert Path(summary["pretrain_checkpoint"]).is_file()
+    assert (tmp_path / "runs" / "data" / "manifest.json").is_file() and (tmp_path / "mlflow.db").is_file()
     assert summary["splits"]["train"]["samples"] > 0 and summary["splits"]["val"]["samples"] > 0
 
 
