@@ -84,7 +84,7 @@ def drive_route(env: DriveEnv, route_id: int, config: PrepConfig) -> list[dict]:
         tracks.record(env)
         if step % config.sample_every == 0:
             question, answer = random_vqa(env, rng)
-            pending.append((step, obs, commentary(env._expert.reason), question, answer))
+            pending.append((step, obs, commentary(env.expert_reason), question, answer))
         obs, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             break

@@ -37,7 +37,7 @@ from clear.envs.metrics import EpisodeMetrics, comfort_violations
 from clear.envs.reward import RewardConfig, soft_penalties, step_reward
 from clear.envs.roads import RouteGeometry
 from clear.envs.routes import SUITES, RouteSpec, make_route, suite_size
-from clear.envs.scenarios import TrafficConfigView, TrafficManager
+from clear.envs.scenarios import NonReversing, TrafficConfigView, TrafficManager
 
 COMMANDS = ("follow lane", "change left", "change right", "take exit")
 FOLLOW_LANE, CHANGE_LEFT, CHANGE_RIGHT, TAKE_EXIT = range(4)
@@ -104,13 +104,8 @@ def make_env_config(config: DriveEnvConfig | dict | None = None, **overrides: An
     return cfg
 
 
-class EgoVehicle(Vehicle):
+class EgoVehicle(NonReversing, Vehicle):
     """The ego: highway-env's kinematic bicycle model, which never rolls backwards."""
-
-    def step(self, dt: float) -> None:
-        super().step(dt)
-        if self.speed < 0:
-            self.speed = 0.0
 
 
 class DriveEnv(gym.Env):
@@ -402,4 +397,9 @@ class DriveEnv(gym.Env):
         if self._expert is None:
             self._expert = PrivilegedExpert(self)
         return self._expert.act()
+
+    @property
+    def expert_reason(self) -> str:
+        """Why the expert chose its last action (e.g. "overtake", "give way"): IL commentary."""
+        return self._expert.reason if self._expert is not None else "follow"
 

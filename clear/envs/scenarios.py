@@ -27,7 +27,16 @@ def idm_stop_acceleration(speed: float, distance: float, a_max: float = 3.0, b: 
     return float(-a_max * (desired / max(distance, 0.1)) ** 2)
 
 
-class NpcVehicle(IDMVehicle):
+class NonReversing:
+    """Mixin: highway-env lets a braking vehicle's speed go negative (it reverses); ours stop instead."""
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        if self.speed < 0:
+            self.speed = 0.0
+
+
+class NpcVehicle(NonReversing, IDMVehicle):
     """IDM + MOBIL traffic with a route-local lane lookup and lane-end awareness (lane drops, ramps)."""
 
     def __init__(self, road: Road, position, geometry: RouteGeometry, heading: float = 0.0,
@@ -35,12 +44,6 @@ class NpcVehicle(IDMVehicle):
         self.geometry = geometry
         super().__init__(road, np.array(position, dtype=float), heading, speed,
                          target_speed=target_speed, enable_lane_change=enable_lane_change)
-
-    def step(self, dt: float) -> None:
-        super().step(dt)
-        # highway-env lets a braking vehicle's speed go negative (it reverses); traffic stops instead.
-        if self.speed < 0:
-            self.speed = 0.0
 
     def on_state_update(self) -> None:
         candidates = self.geometry.lanes_near(self.lane_index) if getattr(self, "lane_index", None) else None
