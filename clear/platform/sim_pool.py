@@ -334,6 +334,8 @@ class SimPoolConfig:
     simulator_resource_per_actor: float = 1.0
     # CPUs reserved per actor.
     num_cpus_per_actor: float = 1.0
+    # GPUs reserved per actor (CARLA renders on a GPU; 0.5 packs two simulators per GPU, as in the paper).
+    num_gpus_per_actor: float = 0.0
     # How often Ray restarts a crashed actor (-1: forever); past that the pool raises SimulatorUnavailable.
     max_restarts: int = 3
     # Longest wait for one batched step; a slower actor is treated as hung, killed and restarted.
@@ -351,7 +353,7 @@ class SimPoolConfig:
                 f"SimPoolConfig.groups_per_actor must divide envs_per_actor={self.envs_per_actor} (at most one "
                 f"group per env), got {self.groups_per_actor}; use groups_per_actor=1 for one call per actor"
             )
-        for name in ("simulator_resource_per_actor", "num_cpus_per_actor"):
+        for name in ("simulator_resource_per_actor", "num_cpus_per_actor", "num_gpus_per_actor"):
             value = getattr(self, name)
             if value < 0:
                 raise ConfigError(f"SimPoolConfig.{name} must be >= 0, got {value}")
@@ -434,6 +436,7 @@ class SimulatorPool:
         actor_class = SimulatorActor.options(
             resources=resources,
             num_cpus=config.num_cpus_per_actor,
+            num_gpus=config.num_gpus_per_actor,
             max_restarts=config.max_restarts,
             max_task_retries=0,  # a step must never be silently replayed on a restarted simulator
         )

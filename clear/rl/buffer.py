@@ -2,6 +2,10 @@
 
 Observations are a tensor or a flat ``dict[str, Tensor]`` (e.g. the frozen VLA's ``{"features": h_t,
 "base_plan": u_hat}``), so the PPO update never re-runs the backbone: it only sees what the buffer kept.
+
+Steps can be marked invalid (``drop_episode``: a simulator crash lost the episode they belong to) and a
+rollout can end early (``finish(partial=True)``: DD-PPO preemption of a straggler); ``finish`` returns
+only the valid steps, so the update trains on intact trajectories only.
 """
 
 from __future__ import annotations
@@ -44,6 +48,14 @@ class Batch:
                      logprobs=self.logprobs[index], values=self.values[index],
                      advantages=self.advantages[index], returns=self.returns[index])
 
+    def split(self, count: int, generator: torch.Generator | None = None) -> Iterator["Batch"]:
+        """One epoch as exactly ``count`` minibatches of near-equal size (some empty if len < count)."""
+        if count <= 0:
+            raise ValueError(f"minibatch count must be >= 1, got {count}")
+        order = torch.randperm(len(self), generator=generator)
+        for part in torch.tensor_split(order, count):
+            yield self[part]
+
     def minibatches(self, size: int, generator: torch.Generator | None = None) -> Iterator["Batch"]:
         """One epoch: a fresh random permutation cut into ``len(self) // size`` minibatches of ``size``."""
         if size <= 0 or len(self) % size:
@@ -79,11 +91,13 @@ class RolloutBuffer:
         self.terminated = zeros(t, n, dtype=torch.bool)
         self.truncated = zeros(t, n, dtype=torch.bool)
         self.final_values = zeros(t, n)  # V(final obs) at truncated steps, 0 elsewhere
+        self.valid = torch.ones(t, n, dtype=torch.bool, device=self.device)  # False: step of a lost episode
         self.step = 0
 
     def reset(self) -> None:
         """Start a new rollout (storage is overwritten in place)."""
         self.final_values.zero_()
+        self.valid.fill_(True)
         self.step = 0
 
     @property
@@ -112,16 +126,42 @@ class RolloutBuffer:
         mask = torch.as_tensor(env_mask, dtype=torch.bool, device=self.device)
         self.final_values[step, mask] = torch.as_tensor(values).to(self.final_values).reshape(-1)
 
-    def finish(self, last_values: Tensor, gamma: float, lam: float) -> Batch:
-        """GAE over the full rollout, then flatten (T, N) -> (T * N,) into a Batch."""
-        if not self.full:
+    def drop_episode(self, env: int, first_step: int) -> None:
+        """Mark env ``env``'s steps ``first_step`` .. the last one recorded as a lost episode's.
+
+        Called when the simulator reports the episode in flight lost: those steps are excluded from the
+        batch, and the last of them ends the (now meaningless) GAE recursion so nothing leaks across.
+        """
+        if self.step == 0 or not 0 <= first_step < self.step:
+            raise ValueError(f"first_step {first_step} outside the {self.step} recorded steps")
+        self.valid[first_step:self.step, env] = False
+        self.truncated[self.step - 1, env] = True  # cut the recursion; the value target is unused
+        self.terminated[self.step - 1, env] = False
+        self.final_values[self.step - 1, env] = 0.0
+
+    @property
+    def num_valid(self) -> int:
+        """Valid steps recorded so far (what ``finish`` will return)."""
+        return int(self.valid[: self.step].sum())
+
+    def finish(self, last_values: Tensor, gamma: float, lam: float, partial: bool = False) -> Batch:
+        """GAE over the rollout, then flatten (T, N) -> (T * N,) keeping the valid steps, time-major.
+
+        ``partial`` accepts a rollout stopped before ``num_steps`` (a preempted straggler): GAE runs over
+        the steps recorded, bootstrapping from ``last_values`` after the last of them.
+        """
+        if not self.full and not (partial and self.step > 0):
             raise RuntimeError(f"rollout incomplete: {self.step} of {self.num_steps} steps recorded")
-        next_values = successor_values(self.values, last_values, self.truncated, self.final_values)
-        advantages, returns = compute_gae(self.rewards, self.values, next_values, self.terminated,
-                                          self.truncated, gamma, lam)
+        t = self.step
+        next_values = successor_values(self.values[:t], last_values, self.truncated[:t], self.final_values[:t])
+        advantages, returns = compute_gae(self.rewards[:t], self.values[:t], next_values, self.terminated[:t],
+                                          self.truncated[:t], gamma, lam)
+        keep = self.valid[:t].reshape(-1)
+        all_valid = bool(keep.all())
 
         def flat(x: Tensor) -> Tensor:
-            return x.reshape(self.num_steps * self.num_envs, *x.shape[2:])
+            x = x[:t].reshape(t * self.num_envs, *x.shape[2:])
+            return x if all_valid else x[keep]
 
         return Batch(obs=map_obs(self.obs, flat), actions=flat(self.actions), logprobs=flat(self.logprobs),
                      values=flat(self.values), advantages=flat(advantages), returns=flat(returns))

@@ -111,6 +111,8 @@ class ActorCritic(Protocol):
 
 # -- loss pieces (pure functions of one minibatch) ---------------------------------------------------------------
 def normalize(advantages: Tensor, eps: float = 1e-8) -> Tensor:
+    if advantages.numel() < 2:  # a one-sample minibatch (partial batch) has no spread to scale by
+        return advantages - advantages.mean()
     return (advantages - advantages.mean()) / (advantages.std() + eps)
 
 
@@ -149,25 +151,42 @@ def explained_variance(predicted: Tensor, target: Tensor) -> float:
 # -- the update ---------------------------------------------------------------------------------------------------
 def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, batch: Batch, config: PPOConfig, *,
                world_size: int = 1, generator: torch.Generator | None = None,
-               reduce_mean: Callable[[Tensor], Tensor] | None = None) -> dict[str, float]:
+               reduce_mean: Callable[[Tensor], Tensor] | None = None, allow_partial: bool = False
+               ) -> dict[str, float]:
     """One PPO update on this learner's share of the batch; returns mean diagnostics over the steps done.
 
     ``batch`` must hold ``total_batch / world_size`` samples. ``reduce_mean`` (e.g. an all-reduce average
     over the learner group) is applied to the early-stop statistic so all learners stop together.
+
+    ``allow_partial`` accepts a smaller batch (trajectories dropped after a simulator crash, a rollout
+    preempted as a straggler): each epoch still takes ``total_batch / minibatch`` gradient steps, on
+    near-equal shares of what there is, so every learner of a DDP group takes the same number of
+    all-reduced steps. A minibatch left empty still runs a zero-loss backward, for the same reason.
     """
     config.validate(world_size)
     local_batch, local_minibatch = config.total_batch // world_size, config.minibatch // world_size
-    if len(batch) != local_batch:
+    if len(batch) > local_batch or (len(batch) < local_batch and not allow_partial):
         raise ValueError(f"batch holds {len(batch)} samples; total_batch {config.total_batch} over "
                          f"{world_size} learner(s) needs {local_batch}")
+    num_minibatches = config.total_batch // config.minibatch
     value_clip = config.clip if config.clip_value_loss else None
     sums: dict[str, Tensor] = {}
-    steps, epochs_done, early_stopped = 0, 0, False
+    steps, learned_steps, epochs_done, early_stopped = 0, 0, 0, False
 
     for epoch in range(config.epochs):
         epoch_kl = []
-        for mb in batch.minibatches(local_minibatch, generator):
+        if len(batch) == local_batch:
+            minibatches = batch.minibatches(local_minibatch, generator)
+        else:
+            minibatches = batch.split(num_minibatches, generator)
+        for mb in minibatches:
             new_logprob, entropy, new_value = agent(mb.obs, mb.actions)
+            if len(mb) == 0:  # nothing to learn from, but DDP's all-reduce needs this learner's backward
+                optimizer.zero_grad(set_to_none=True)
+                ((new_logprob.sum() + entropy.sum() + new_value.sum()) * 0.0).backward()
+                optimizer.step()
+                steps += 1
+                continue
             logratio = new_logprob - mb.logprobs
             ratio = logratio.exp()
             with torch.no_grad():
@@ -192,17 +211,18 @@ def ppo_update(agent: ActorCritic, optimizer: torch.optim.Optimizer, batch: Batc
                 sums[key] = sums.get(key, 0.0) + value.float()
             epoch_kl.append(kl)
             steps += 1
+            learned_steps += 1
         epochs_done += 1
 
         if config.target_kl is not None:
-            mean_kl = torch.stack(epoch_kl).mean()
+            mean_kl = torch.stack(epoch_kl).mean() if epoch_kl else torch.zeros(())
             if reduce_mean is not None:
                 mean_kl = reduce_mean(mean_kl)
             if mean_kl > config.target_kl:
                 early_stopped = True
                 break
 
-    diagnostics = {key: float(value) / steps for key, value in sums.items()}
+    diagnostics = {key: float(value) / max(learned_steps, 1) for key, value in sums.items()}
     diagnostics.update(explained_variance=explained_variance(batch.values, batch.returns),
                        minibatch_steps=float(steps), epochs=float(epochs_done),
                        early_stopped=float(early_stopped), lr=float(optimizer.param_groups[0]["lr"]))

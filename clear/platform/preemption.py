@@ -1,0 +1,77 @@
+"""DD-PPO's straggler preemption, for a learner group that collects its rollouts in parallel.
+
+Why: in synchronous distributed PPO every learner waits for the slowest one's rollout before the
+all-reduced update. DD-PPO (Wijmans et al., 2020) lets the stragglers stop early instead: once a share
+``threshold`` of the learners has finished its rollout, the others end theirs after at least
+``min_fraction`` of the steps and go straight to the update. The shared count lives in a tiny Ray actor
+(``RolloutBoard``); each learner polls it every ``poll_every`` steps, so it costs one small call per
+poll, never a barrier.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import ray
+
+from clear.config import ConfigError
+
+
+@dataclass
+class PreemptionConfig:
+    """When straggling learners cut their rollout short (only with two or more learners)."""
+
+    enabled: bool = True
+    threshold: float = 0.6  # share of learners done with their rollout that preempts the rest (DD-PPO: 0.6)
+    min_fraction: float = 0.25  # a preempted learner still collects at least this share of its steps
+    poll_every: int = 4  # group steps between looks at the board
+
+    def validate(self) -> None:
+        if not 0 < self.threshold <= 1:
+            raise ConfigError(f"config key 'preemption.threshold': must be in (0, 1], got {self.threshold}")
+        if not 0 < self.min_fraction <= 1:
+            raise ConfigError(f"config key 'preemption.min_fraction': must be in (0, 1], got {self.min_fraction}")
+        if self.poll_every < 1:
+            raise ConfigError(f"config key 'preemption.poll_every': must be >= 1, got {self.poll_every}")
+
+
+@ray.remote(num_cpus=0)
+class RolloutBoard:
+    """How many learners have finished the rollout of each update."""
+
+    def __init__(self) -> None:
+        self._done: dict[int, int] = {}
+
+    def finish(self, update: int) -> int:
+        self._done[update] = self._done.get(update, 0) + 1
+        for old in [u for u in self._done if u < update - 2]:  # keep the board small
+            del self._done[old]
+        return self._done[update]
+
+    def finished(self, update: int) -> int:
+        return self._done.get(update, 0)
+
+
+class StragglerCheck:
+    """``should_stop(steps_done)`` for one learner's rollout of one update (the sampler's callback)."""
+
+    def __init__(self, board, config: PreemptionConfig, world_size: int, num_steps: int, update: int):
+        self.board, self.config, self.update = board, config, update
+        self.needed = math.ceil(config.threshold * world_size)
+        self.min_steps = max(1, math.ceil(config.min_fraction * num_steps))
+        self.active = config.enabled and world_size > 1 and board is not None
+        self._polls = 0
+
+    def __call__(self, steps_done: int) -> bool:
+        if not self.active or steps_done < self.min_steps:
+            return False
+        self._polls += 1
+        if self._polls % self.config.poll_every:
+            return False
+        return ray.get(self.board.finished.remote(self.update)) >= self.needed
+
+    def finished(self) -> None:
+        """Tell the others this learner's rollout is done (preempted or not: it will not collect more)."""
+        if self.active:
+            ray.get(self.board.finish.remote(self.update))

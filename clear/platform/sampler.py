@@ -1,0 +1,247 @@
+"""One learner's rollout collection over its slice of the simulator pool, double-buffered.
+
+Why: in the paper's pipeline each learner drives its own simulators. The policy (frozen VLA + a small
+actor-critic) runs on the learner, the envs on simulator nodes. So the simulators never wait on the
+policy, the learner's envs are split into ``rollout_groups`` groups (default 2) that alternate: while
+the policy computes actions for group A, group B's simulators are stepping, and the reverse.
+
+What the sampler guarantees (what the PPO update relies on):
+
+* Frozen features once per step: ``RolloutPolicy.encode`` (the VLA forward) runs once per env step,
+  batched over a group; the buffer stores its output, so PPO epochs never re-run the backbone.
+* Intact trajectories only: when the pool reports an episode lost (its simulator crashed), every step
+  of that episode recorded in this rollout is dropped from the batch (``RolloutBuffer.drop_episode``);
+  the rows after it start a new episode. Steps a previous update already trained on stay as they were
+  (their GAE targets were bootstrapped at that rollout's end and do not depend on the crash).
+* Exact accounting: ``Rollout.env_steps = valid + dropped`` steps; ``valid`` is ``len(batch)``.
+* Truncation bootstraps from V(final observation) (encoded on the fly), termination does not.
+* Straggler preemption (DD-PPO): ``collect(should_stop)`` asks ``should_stop(steps_done)`` after each
+  group step; once it says so, every group stops after its step in flight and the rollout is shorter.
+
+The policy acts at the *start* of each step with the current parameters: at a rollout's end only the
+frozen features of the next observations are kept, so the first step of the next rollout samples its
+actions from the updated policy, as PPO requires.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from clear.platform.sim_pool import SimulatorPool, StepBatch
+from clear.rl.buffer import Batch, Obs, RolloutBuffer, map_obs
+
+
+class RolloutPolicy(Protocol):
+    """What the sampler needs from the policy side (``clear.models.acting`` has the VLA one)."""
+
+    def encode(self, observations: Sequence[Any]) -> Obs:
+        """Frozen features of raw env observations, batched (what the buffer stores)."""
+
+    def act(self, features: Obs) -> tuple[Tensor, Tensor, Tensor]:
+        """(actions, logprobs, values) sampled by the current policy, each with batch dim first."""
+
+    def value(self, features: Obs) -> Tensor:
+        """V(features), (B,)."""
+
+    def env_actions(self, features: Obs, actions: Tensor) -> list[Any]:
+        """What each env executes for the sampled ``actions`` (e.g. the residual added to the VLA plan)."""
+
+
+@dataclass
+class FinishedEpisode:
+    """One episode that ended (terminated or truncated) during the rollout."""
+
+    env_index: int
+    episode_return: float
+    length: int  # steps of the episode, including those collected in earlier rollouts
+    truncated: bool
+    metrics: dict = field(default_factory=dict)  # the env's ``final_info["episode_metrics"]`` if any
+
+
+@dataclass
+class Rollout:
+    """What one ``collect`` returns: the batch of valid steps and the accounting around it."""
+
+    batch: Batch
+    env_steps: int  # steps the simulators took for this rollout (valid + dropped)
+    dropped_steps: int  # steps of lost episodes, excluded from the batch
+    lost_episodes: int
+    steps_per_group: list[int]  # < num_steps where the rollout was preempted
+    preempted: bool
+    episodes: list[FinishedEpisode]
+    seconds: float  # wall time of the collection
+    encode_seconds: float  # frozen-feature (VLA) time inside it
+    act_seconds: float  # actor-critic sampling time inside it
+    wait_seconds: float  # time blocked on simulator replies
+
+
+@dataclass
+class _Group:
+    """One rollout group: its pool groups, env columns, buffer and the state carried across rollouts."""
+
+    pool_groups: list[int]
+    env_indices: list[int]
+    buffer: RolloutBuffer | None = None
+    features: Obs | None = None  # frozen features of the observations to act on next
+    # Per env: the buffer step where its current episode began in this rollout (-1: in an earlier one).
+    episode_start: np.ndarray | None = None
+    episode_return: np.ndarray | None = None
+    episode_length: np.ndarray | None = None
+    pending: tuple[Tensor, Tensor, Tensor] | None = None  # (actions, logprobs, values) of the step in flight
+    steps: int = 0
+
+
+class RolloutSampler:
+    """Collects ``num_steps`` steps from every env of ``pool`` per ``collect``, groups alternating."""
+
+    def __init__(self, pool: SimulatorPool, policy: RolloutPolicy, num_steps: int, rollout_groups: int = 2,
+                 gamma: float = 0.99, gae_lambda: float = 0.95):
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        if not 1 <= rollout_groups <= pool.num_groups:
+            raise ValueError(f"rollout_groups must be in [1, {pool.num_groups}] (the pool's groups: "
+                             f"{pool.num_actors} actors x {pool.groups_per_actor}), got {rollout_groups}")
+        self.pool, self.policy, self.num_steps = pool, policy, num_steps
+        self.gamma, self.gae_lambda = gamma, gae_lambda
+        # Pool group q -> rollout group q % R: with >= 2 groups per actor every actor has envs in each
+        # rollout group (it always has a call queued); with one group per actor, actors alternate.
+        self.groups = []
+        for r in range(rollout_groups):
+            pool_groups = [q for q in range(pool.num_groups) if q % rollout_groups == r]
+            envs = [e for q in pool_groups for e in pool.group_env_range(q)]
+            self.groups.append(_Group(pool_groups, envs))
+        self._started = False
+
+    @property
+    def num_envs(self) -> int:
+        return self.pool.num_envs
+
+    def reset(self, seed: int | None) -> None:
+        """Reset every env (a new episode everywhere) and encode the first observations."""
+        obs = self.pool.reset(seed=seed)
+        for group in self.groups:
+            n = len(group.env_indices)
+            group.features = self.policy.encode([obs[e] for e in group.env_indices])
+            group.episode_start = np.zeros(n, dtype=np.int64)
+            group.episode_return = np.zeros(n)
+            group.episode_length = np.zeros(n, dtype=np.int64)
+        self._started = True
+
+    def collect(self, should_stop: Callable[[int], bool] | None = None) -> Rollout:
+        """One rollout of up to ``num_steps`` steps per env; see the module docstring for the guarantees."""
+        if not self._started:
+            raise RuntimeError("call reset(seed) before collect()")
+        started = time.perf_counter()
+        timers = {"encode": 0.0, "act": 0.0, "wait": 0.0}
+        episodes: list[FinishedEpisode] = []
+        lost = 0
+        for group in self.groups:
+            group.steps = 0
+            group.episode_start[:] = -1  # every episode in flight began before this rollout
+            self._ensure_buffer(group)
+            group.buffer.reset()
+        for group in self.groups:
+            self._submit(group, timers)
+        active = list(self.groups)
+        preempted = False
+        while active:
+            for group in list(active):
+                waited = time.perf_counter()
+                step = self.pool.collect(group.pool_groups)
+                timers["wait"] += time.perf_counter() - waited
+                lost += self._record(group, step, episodes, timers)
+                done = group.steps == self.num_steps
+                if not done and should_stop is not None and should_stop(min(g.steps for g in self.groups)):
+                    preempted = True
+                if done or preempted:
+                    active.remove(group)
+                else:
+                    self._submit(group, timers)
+        batches, dropped, env_steps = [], 0, 0
+        for group in self.groups:
+            buffer = group.buffer
+            with torch.no_grad():
+                last_values = self.policy.value(group.features)
+            batches.append(buffer.finish(last_values, self.gamma, self.gae_lambda, partial=True))
+            env_steps += buffer.step * buffer.num_envs
+            dropped += buffer.step * buffer.num_envs - buffer.num_valid
+        return Rollout(batch=_concat(batches), env_steps=env_steps, dropped_steps=dropped, lost_episodes=lost,
+                       steps_per_group=[g.steps for g in self.groups], preempted=preempted, episodes=episodes,
+                       seconds=time.perf_counter() - started, encode_seconds=timers["encode"],
+                       act_seconds=timers["act"], wait_seconds=timers["wait"])
+
+    # --- one group step ------------------------------------------------------------------------------
+
+    def _ensure_buffer(self, group: _Group) -> None:
+        if group.buffer is not None:
+            return
+        spec = map_obs(group.features, lambda x: tuple(x.shape[1:]))
+        dtype = next(iter(group.features.values())).dtype if isinstance(group.features, dict) else group.features.dtype
+        with torch.no_grad():
+            actions, _, _ = self.policy.act(group.features)  # only for the action size
+        group.buffer = RolloutBuffer(self.num_steps, len(group.env_indices), spec, int(actions.shape[-1]),
+                                     obs_dtype=dtype)
+
+    def _submit(self, group: _Group, timers: dict[str, float]) -> None:
+        """Sample actions for the group's current observations and start its simulators stepping."""
+        began = time.perf_counter()
+        with torch.no_grad():
+            actions, logprobs, values = self.policy.act(group.features)
+            env_actions = self.policy.env_actions(group.features, actions)
+        timers["act"] += time.perf_counter() - began
+        group.pending = (actions, logprobs, values)
+        m = self.pool.envs_per_group
+        for k, q in enumerate(group.pool_groups):
+            self.pool.submit_step(q, env_actions[k * m:(k + 1) * m])
+
+    def _record(self, group: _Group, step: StepBatch, episodes: list[FinishedEpisode],
+                timers: dict[str, float]) -> int:
+        """Store the transition, bootstrap truncations, drop lost episodes; returns the losses seen."""
+        actions, logprobs, values = group.pending
+        t = group.buffer.step
+        group.buffer.add(group.features, actions, logprobs, values, torch.as_tensor(step.rewards, dtype=torch.float32),
+                         torch.as_tensor(step.terminated), torch.as_tensor(step.truncated))
+        group.steps += 1
+        began = time.perf_counter()
+        truncated = np.flatnonzero(step.truncated & ~step.lost)
+        if truncated.size:  # bootstrap from the episode's true final observation, not the reset one
+            final = self.policy.encode([step.infos[i]["final_obs"] for i in truncated])
+            with torch.no_grad():
+                mask = torch.zeros(len(step), dtype=torch.bool)
+                mask[torch.as_tensor(truncated)] = True
+                group.buffer.set_final_values(t, mask, self.policy.value(final))
+        group.features = self.policy.encode(step.obs)
+        timers["encode"] += time.perf_counter() - began
+
+        group.episode_return += step.rewards
+        group.episode_length += 1
+        for i in range(len(step)):
+            if step.lost[i]:
+                group.buffer.drop_episode(i, max(int(group.episode_start[i]), 0))
+            elif step.terminated[i] or step.truncated[i]:
+                info = step.infos[i].get("final_info", {})
+                episodes.append(FinishedEpisode(int(step.env_indices[i]), float(group.episode_return[i]),
+                                                int(group.episode_length[i]), bool(step.truncated[i]),
+                                                dict(info.get("episode_metrics", {}))))
+            if step.new_episode[i]:
+                group.episode_start[i] = t + 1
+                group.episode_return[i], group.episode_length[i] = 0.0, 0
+        return int(step.lost.sum())
+
+
+def _concat(batches: list[Batch]) -> Batch:
+    if len(batches) == 1:
+        return batches[0]
+    first = batches[0]
+    if isinstance(first.obs, dict):
+        obs: Obs = {key: torch.cat([b.obs[key] for b in batches]) for key in first.obs}
+    else:
+        obs = torch.cat([b.obs for b in batches])
+    return Batch(obs=obs, **{name: torch.cat([getattr(b, name) for b in batches])
+                             for name in ("actions", "logprobs", "values", "advantages", "returns")})

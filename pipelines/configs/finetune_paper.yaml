@@ -1,0 +1,46 @@
+# Stage finetune at paper scale ("Heterogeneous Finetuning Pipeline"): 64 simulators, two per V100
+# (0.5 of the V100 tag each), 8 H100 learners (8 simulators each, in 2 alternating groups of 4),
+# DD-PPO with total / mini batch 16384 / 4096 over 100M samples.
+# Submit: ray job submit --working-dir . -- python pipelines/finetune.py --config pipelines/configs/finetune_paper.yaml
+# Scaling ladder: add scaling_point=10M (1024 / 256) or scaling_point=40M (4096 / 1024).
+pretrain_checkpoint: runs/pretrain/vla.pt
+output_dir: runs/finetune_paper
+run_name: finetune_paper
+total_samples: 100000000
+num_learners: 8
+use_gpu: true
+cpus_per_learner: 4
+max_failures: 3
+checkpoint_every: 20
+rollout_groups: 2
+ppo:
+  total_batch: 16384    # T = 16384 / 64 simulators = 256 steps per simulator per update
+  minibatch: 4096
+  epochs: 3
+  clip: 0.1
+  gamma: 0.99
+  gae_lambda: 0.95
+  lr: 2.5e-4
+  lr_schedule: linear
+policy:
+  action_space: waypoint
+simulators:
+  num_actors: 64
+  envs_per_actor: 1
+  groups_per_actor: 1
+  simulator_resource_per_actor: 0.001   # the V100 tag only pins the node; the GPU share packs 2 per GPU
+  num_gpus_per_actor: 0.5
+  num_cpus_per_actor: 1
+  step_timeout_s: 120
+  restart_timeout_s: 600
+preemption:
+  enabled: true
+  threshold: 0.6
+  min_fraction: 0.25
+cluster:
+  address: auto
+  simulator_resource: "accelerator_type:V100"
+  learner_resource: "accelerator_type:H100"
+tracking:
+  tracking_uri: http://127.0.0.1:5000   # an MLflow server every node reaches (see README)
+  experiment: clear

@@ -1,0 +1,381 @@
+"""Stage ``finetune``: closed-loop DD-PPO of the residual waypoint policy around the frozen VLA.
+
+The paper's heterogeneous pipeline ("Heterogeneous Finetuning Pipeline"):
+- Learner group: a Ray Train ``TorchTrainer``. Its workers need the learner resource tag, and DDP
+  all-reduces the actor-critic's gradients (DD-PPO).
+- Each learner owns a slice of the simulators: its own ``SimulatorPool``, whose actors need the
+  simulator tag. It drives them with a double-buffered ``RolloutSampler``. The frozen VLA runs once per
+  step, batched over a group, and the buffer keeps its features (h_t, u_hat).
+- Stragglers are preempted as in DD-PPO (``PreemptionConfig``). A crashed simulator loses its episodes;
+  the sampler drops them and training goes on.
+- A learner failure restarts the group from the latest checkpoint (``FailureConfig``). That checkpoint
+  holds the policy, optimizer, counters and config. RNG streams are derived from (seed, rank, update).
+- MLflow: per update, the x-axis is the sample counter.
+
+Configs: ``finetune.yaml`` (local laptop), ``finetune_paper.yaml`` (64 simulators at 2 per V100, 8
+H100 learners, 16384 / 4096, 100M samples). The scaling ladder's points are named overrides:
+``scaling_point=10M|40M|100M`` sets total samples, total batch and minibatch together.
+
+    python pipelines/finetune.py [--config pipelines/configs/finetune.yaml] [key=value ...]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from clear.config import ConfigError, config_hash, parse_stage_args, to_dict
+from clear.envs.drive_env import DriveEnvConfig
+from clear.models.acting import PolicyConfig
+from clear.platform import ClusterConfig, SimPoolConfig, connect, shutdown
+from clear.platform.preemption import PreemptionConfig
+from clear.platform.tracking import Tracker, TrackingConfig, resolve_tracking_uri
+from clear.rl.ppo import PPOConfig
+
+log = logging.getLogger("clear.finetune")
+
+DEFAULT_CONFIG = Path(__file__).parent / "configs" / "finetune.yaml"
+FINETUNED_FILE = "finetuned.pt"
+TRAIN_STATE_FILE = "train_state.pt"
+# The paper's scaling ablation: (total samples, total batch, minibatch).
+SCALING_LADDER = {"10M": (10_000_000, 1024, 256), "40M": (40_000_000, 4096, 1024),
+                  "100M": (100_000_000, 16384, 4096)}
+ENV_SETTINGS = ("action_space", "anchors_x", "lateral_limit", "min_speed_command", "max_speed_command",
+                "image_width", "image_height", "simulation_frequency", "policy_frequency", "suite")
+
+
+@dataclass
+class FinetuneConfig:
+    """One closed-loop RL finetuning run."""
+
+    pretrain_checkpoint: str = "runs/pretrain/vla.pt"  # the pretrain stage's output
+    output_dir: str = "runs/finetune"  # finetuned checkpoint + Ray Train run storage
+    run_name: str = "finetune"  # Ray Train run name: re-running with the same name resumes it
+    total_samples: int = 8192  # env steps to train on (valid samples; dropped ones do not count)
+    scaling_point: str | None = None  # 10M | 40M | 100M: sets total_samples, ppo.total_batch, ppo.minibatch
+    num_learners: int = 1  # learner group size (DD-PPO)
+    use_gpu: bool = False
+    cpus_per_learner: float = 1.0
+    max_failures: int = 1  # learner failures Ray Train recovers from (restores the latest checkpoint)
+    checkpoint_every: int = 4  # updates between checkpoints (the last update always checkpoints)
+    rollout_groups: int = 2  # env groups per learner that alternate (double-buffered sampling)
+    seed: int = 0
+    ppo: PPOConfig = field(default_factory=lambda: PPOConfig(total_batch=512, minibatch=128))
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    env: DriveEnvConfig = field(default_factory=DriveEnvConfig)  # action_space follows policy.action_space
+    simulators: SimPoolConfig = field(default_factory=lambda: SimPoolConfig(num_actors=1, envs_per_actor=4))
+    preemption: PreemptionConfig = field(default_factory=PreemptionConfig)
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+
+    @property
+    def envs_per_learner(self) -> int:
+        return self.simulators.num_actors // self.num_learners * self.simulators.envs_per_actor
+
+    @property
+    def rollout_steps(self) -> int:
+        """T: steps per env per update."""
+        return self.ppo.total_batch // (self.num_learners * self.envs_per_learner)
+
+    def validate(self) -> None:
+        if self.scaling_point is not None:
+            if self.scaling_point not in SCALING_LADDER:
+                raise ConfigError(f"config key 'scaling_point': {self.scaling_point!r} is not one of "
+                                  f"{sorted(SCALING_LADDER)}")
+            self.total_samples, self.ppo.total_batch, self.ppo.minibatch = SCALING_LADDER[self.scaling_point]
+        for key in ("total_samples", "num_learners", "checkpoint_every", "rollout_groups", "max_failures"):
+            if getattr(self, key) < (0 if key == "max_failures" else 1):
+                raise ConfigError(f"config key '{key}': must be >= {0 if key == 'max_failures' else 1}, "
+                                  f"got {getattr(self, key)}")
+        self.env.action_space = self.policy.action_space  # one switch for the action-space ablation
+        self.env.validate()
+        self.policy.validate()
+        self.simulators.validate()
+        self.preemption.validate()
+        self.cluster.validate()
+        self.ppo.validate(self.num_learners)
+        if self.simulators.num_actors % self.num_learners:
+            raise ConfigError(f"config key 'simulators.num_actors': {self.simulators.num_actors} simulator actors "
+                              f"cannot be split evenly over {self.num_learners} learners")
+        groups = self.simulators.num_actors // self.num_learners * self.simulators.groups_per_actor
+        if self.rollout_groups > groups:
+            raise ConfigError(f"config key 'rollout_groups': {self.rollout_groups} > the {groups} simulator groups "
+                              f"each learner has (actors per learner x simulators.groups_per_actor)")
+        envs = self.num_learners * self.envs_per_learner
+        if self.ppo.total_batch % envs:
+            raise ConfigError(f"config key 'ppo.total_batch': {self.ppo.total_batch} is not a multiple of the "
+                              f"{envs} envs (simulators.num_actors x simulators.envs_per_actor)")
+        # Ray Train workers do not run in the driver's working directory: resolve paths here.
+        self.pretrain_checkpoint = str(Path(self.pretrain_checkpoint).resolve())
+        self.output_dir = str(Path(self.output_dir).resolve())
+        self.tracking.tracking_uri = resolve_tracking_uri(self.tracking.tracking_uri)
+        self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
+
+
+# -- per-update summaries --------------------------------------------------------------------------------
+EPISODE_SUMS = ("episodes", "return", "length", "route_completion", "driving_score", "success",
+                "collision_vehicle", "collision_layout", "speeding")
+
+
+def episode_sums(episodes) -> list[float]:
+    """Sums over the episodes that ended this update, in ``EPISODE_SUMS`` order (all-reduced later)."""
+    sums = [0.0] * len(EPISODE_SUMS)
+    for episode in episodes:
+        m = episode.metrics
+        infractions = m.get("infractions", {})
+        values = (1.0, episode.episode_return, episode.length, m.get("route_completion", 0.0),
+                  m.get("driving_score", 0.0), float(m.get("success", False)),
+                  infractions.get("collision_vehicle", 0), infractions.get("collision_layout", 0),
+                  infractions.get("speeding", 0))
+        sums = [s + float(v) for s, v in zip(sums, values)]
+    return sums
+
+
+def simulator_seconds(before: list[dict], after: list[dict]) -> tuple[float, float]:
+    """(stepping seconds, wall seconds) summed over actors between two ``pool.timing()`` calls.
+
+    A restarted actor's counters start again from 0: its delta is then its new totals.
+    """
+    busy = wall = 0.0
+    for old, new in zip(before, after):
+        restarted = new["uptime_s"] < old["uptime_s"]
+        busy += new["env_seconds"] - (0.0 if restarted else old["env_seconds"])
+        wall += new["uptime_s"] - (0.0 if restarted else old["uptime_s"])
+    return busy, wall
+
+
+# -- the learner worker (runs inside Ray Train) -------------------------------------------------------
+def train_loop_per_worker(loop_config: dict) -> None:
+    import ray.train
+    import ray.train.torch
+    import torch.distributed as dist
+
+    from clear.envs import DriveEnvFactory
+    from clear.models.acting import FrozenVLAPolicy, build_actor_critic
+    from clear.models.checkpoint import load_checkpoint, read_checkpoint
+    from clear.models.policy_checkpoint import save_policy_checkpoint
+    from clear.platform import SimulatorPool, derive_seed
+    from clear.platform.preemption import StragglerCheck
+    from clear.platform.sampler import RolloutSampler
+    from clear.rl.ppo import ppo_update
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    cfg: FinetuneConfig = loop_config["config"]
+    context = ray.train.get_context()
+    rank, world = context.get_world_rank(), context.get_world_size()
+    distributed = world > 1 and dist.is_available() and dist.is_initialized()
+    device = ray.train.torch.get_device() if cfg.use_gpu else torch.device("cpu")
+
+    vla, tokenizer, _ = load_checkpoint(cfg.pretrain_checkpoint, map_location=device)
+    env = cfg.env
+    agent = build_actor_critic(cfg.policy, vla.feature_dim, env.anchors_x, env.lateral_limit,
+                               (env.min_speed_command, env.max_speed_command)).to(device)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.ppo.lr, eps=1e-5)
+    counters = {"update": 0, "samples": 0, "env_steps": 0, "dropped_steps": 0, "lost_episodes": 0}
+    checkpoint = ray.train.get_checkpoint()
+    if checkpoint is not None:  # learner restart or resumed run: continue from the sample counter
+        with checkpoint.as_directory() as folder:
+            state = torch.load(Path(folder) / TRAIN_STATE_FILE, map_location="cpu", weights_only=True)
+        agent.load_state_dict(state["agent"])
+        optimizer.load_state_dict(state["optimizer"])
+        counters.update(state["counters"])
+    ddp_agent = ray.train.torch.prepare_model(agent, move_to_device=False) if distributed else agent
+    policy = FrozenVLAPolicy(vla, tokenizer, agent, cfg.policy, env.anchors_x)
+
+    pool_config = dataclasses.replace(cfg.simulators, num_actors=cfg.simulators.num_actors // world)
+    pool = SimulatorPool(pool_config, DriveEnvFactory(env), cfg.cluster.simulator_resource)
+    tracker = Tracker(cfg.tracking, loop_config["run_id"]) if rank == 0 else None
+    if tracker is not None:
+        tracker.set_tag("rank0_node_id", ray.get_runtime_context().get_node_id())
+        tracker.set_tag("simulator_node_ids", ",".join(sorted(set(pool.placement()))))
+
+    def reduce_mean(x: torch.Tensor) -> torch.Tensor:
+        if distributed:
+            x = x.clone()
+            dist.all_reduce(x)
+            x /= world
+        return x
+
+    try:
+        sampler = RolloutSampler(pool, policy, cfg.rollout_steps, cfg.rollout_groups, cfg.ppo.gamma,
+                                 cfg.ppo.gae_lambda)
+        sampler.reset(derive_seed(cfg.seed, 0, rank, counters["update"]))
+        started = time.perf_counter()
+        samples_at_start = counters["samples"]
+        while counters["samples"] < cfg.total_samples:
+            update = counters["update"]
+            torch.manual_seed(derive_seed(cfg.seed, 1, rank, update))  # action sampling
+            generator = torch.Generator().manual_seed(derive_seed(cfg.seed, 2, rank, update))  # minibatches
+            if cfg.ppo.lr_schedule == "linear":
+                optimizer.param_groups[0]["lr"] = cfg.ppo.lr * max(0.0, 1.0 - counters["samples"] / cfg.total_samples)
+            check = StragglerCheck(loop_config["board"], cfg.preemption, world, cfg.rollout_steps, update)
+            timing_before = pool.timing()
+            rollout = sampler.collect(check)
+            check.finished()
+            busy, wall = simulator_seconds(timing_before, pool.timing())
+            update_began = time.perf_counter()
+            stats = ppo_update(ddp_agent, optimizer, rollout.batch, cfg.ppo, world_size=world, generator=generator,
+                               reduce_mean=reduce_mean if distributed else None, allow_partial=True)
+            update_seconds = time.perf_counter() - update_began
+
+            totals = torch.tensor([len(rollout.batch), rollout.env_steps, rollout.dropped_steps,
+                                   rollout.lost_episodes, float(rollout.preempted), busy, wall,
+                                   rollout.seconds * pool.num_actors, *episode_sums(rollout.episodes)],
+                                  dtype=torch.float64)
+            if distributed:
+                dist.all_reduce(totals)
+            (valid, env_steps, dropped, lost, preempted, busy, wall, rollout_actor_s), episodes = \
+                totals[:8].tolist(), dict(zip(EPISODE_SUMS, totals[8:].tolist()))
+            counters.update(update=update + 1, samples=counters["samples"] + int(valid),
+                            env_steps=counters["env_steps"] + int(env_steps),
+                            dropped_steps=counters["dropped_steps"] + int(dropped),
+                            lost_episodes=counters["lost_episodes"] + int(lost))
+            elapsed = time.perf_counter() - started
+            metrics = {f"ppo/{k}": v for k, v in stats.items()}
+            metrics.update({"samples": counters["samples"], "update": counters["update"],
+                            "env_steps": counters["env_steps"], "dropped_steps": counters["dropped_steps"],
+                            "lost_episodes": counters["lost_episodes"], "preempted_learners": preempted,
+                            "sps": (counters["samples"] - samples_at_start) / elapsed,
+                            "rollout_sps": valid / max(rollout.seconds, 1e-9),
+                            "rollout_seconds": rollout.seconds, "update_seconds": update_seconds,
+                            "vla_seconds": rollout.encode_seconds,
+                            # share of simulator wall time spent stepping envs (PPO update time included)
+                            "sim_utilization": busy / wall if wall else 0.0,
+                            # the same during rollout collection only
+                            "sim_utilization_rollout": busy / rollout_actor_s if rollout_actor_s else 0.0})
+            if episodes["episodes"]:
+                n = episodes.pop("episodes")
+                metrics["episodes"] = n
+                metrics.update({f"episode/{k}": v / n for k, v in episodes.items()})
+            last = counters["samples"] >= cfg.total_samples
+            saved = None
+            with tempfile.TemporaryDirectory() as folder:
+                if rank == 0:
+                    tracker.log_metrics(metrics, step=counters["samples"])
+                    log.info("update %d samples %d sps %.1f return %.3f DS %.1f RC %.1f sim_util %.2f",
+                             counters["update"], counters["samples"], metrics["sps"],
+                             metrics.get("episode/return", float("nan")),
+                             metrics.get("episode/driving_score", float("nan")),
+                             metrics.get("episode/route_completion", float("nan")), metrics["sim_utilization"])
+                    if last or counters["update"] % cfg.checkpoint_every == 0:
+                        torch.save({"agent": {k: v.detach().cpu() for k, v in agent.state_dict().items()},
+                                    "optimizer": optimizer.state_dict(), "counters": dict(counters),
+                                    "config": to_dict(cfg)}, Path(folder) / TRAIN_STATE_FILE)
+                        save_policy_checkpoint(Path(folder) / FINETUNED_FILE, agent, cfg.policy,
+                                               {k: getattr(env, k) for k in ENV_SETTINGS},
+                                               read_checkpoint(cfg.pretrain_checkpoint),
+                                               extra={k: int(v) for k, v in counters.items()})
+                        tracker.log_artifact(Path(folder) / FINETUNED_FILE,
+                                             artifact_path=f"checkpoints/update_{counters['update']:06d}")
+                        saved = ray.train.Checkpoint.from_directory(folder)
+                ray.train.report({k: float(v) for k, v in metrics.items()}, checkpoint=saved)
+    finally:
+        pool.close()
+
+
+# -- the driver -------------------------------------------------------------------------------------------
+class FinetuneRecipe:
+    """setup -> train -> save_checkpoint -> cleanup."""
+
+    def __init__(self, config: FinetuneConfig):
+        self.config = config
+        self.output = Path(config.output_dir)
+        self.owns_ray = False
+        self.board = None
+        self.tracker = Tracker(config.tracking)
+        self.vla_extra: dict = {}
+
+    def setup(self) -> None:
+        from clear.models.checkpoint import read_checkpoint
+
+        cfg = self.config
+        payload = read_checkpoint(cfg.pretrain_checkpoint)  # fail before starting anything
+        image = [payload["config"]["image_height"], payload["config"]["image_width"]]
+        if image != [cfg.env.image_height, cfg.env.image_width]:
+            raise ConfigError(f"config key 'env.image_height/width': the VLA in {cfg.pretrain_checkpoint} expects "
+                              f"{image} images, the env renders {[cfg.env.image_height, cfg.env.image_width]}")
+        self.vla_extra = payload["extra"]
+        self.owns_ray = connect(cfg.cluster)
+        if cfg.num_learners > 1 and cfg.preemption.enabled:
+            from clear.platform.preemption import RolloutBoard
+
+            self.board = RolloutBoard.remote()
+        self.tracker.start(cfg.run_name, to_dict(cfg),
+                           {"stage": "finetune", "config_hash": config_hash(cfg),
+                            "action_space": cfg.policy.action_space,
+                            "scaling_point": str(cfg.scaling_point),
+                            "pretrain_checkpoint": cfg.pretrain_checkpoint,
+                            "pretrain_dataset_hash": str(self.vla_extra.get("dataset_hash", ""))})
+
+    def train(self):
+        from ray.train import FailureConfig, RunConfig, ScalingConfig
+        from ray.train.torch import TorchTrainer
+
+        cfg = self.config
+        resources = {"CPU": cfg.cpus_per_learner, cfg.cluster.learner_resource: 1}
+        trainer = TorchTrainer(
+            train_loop_per_worker,
+            train_loop_config={"config": cfg, "run_id": self.tracker.run_id, "board": self.board},
+            scaling_config=ScalingConfig(num_workers=cfg.num_learners, use_gpu=cfg.use_gpu,
+                                         resources_per_worker=resources),
+            run_config=RunConfig(name=cfg.run_name, storage_path=str(self.output / "ray_train"),
+                                 failure_config=FailureConfig(max_failures=cfg.max_failures)),
+        )
+        return trainer.fit()
+
+    def save_checkpoint(self, result) -> Path:
+        if result.checkpoint is None:
+            raise RuntimeError("finetuning finished without a checkpoint")
+        final = self.output / FINETUNED_FILE
+        self.output.mkdir(parents=True, exist_ok=True)
+        with result.checkpoint.as_directory() as folder:
+            tmp = final.with_name(f".{final.name}.tmp")
+            shutil.copyfile(Path(folder) / FINETUNED_FILE, tmp)
+            tmp.replace(final)
+        self.tracker.log_artifact(final, artifact_path="checkpoints")
+        return final
+
+    def cleanup(self, status: str) -> None:
+        if self.tracker.run_id is not None:
+            self.tracker.end(status)
+        if self.board is not None:
+            import ray
+
+            ray.kill(self.board)
+            self.board = None
+        if self.owns_ray:
+            shutdown()
+
+
+def run_finetune(config: FinetuneConfig) -> tuple[FinetuneRecipe, Path, dict]:
+    """The whole stage; the MLflow run ends FINISHED or FAILED whatever happens. Returns the last metrics."""
+    recipe = FinetuneRecipe(config)
+    status = "FAILED"
+    try:
+        recipe.setup()
+        result = recipe.train()
+        final = recipe.save_checkpoint(result)
+        status = "FINISHED"
+    finally:
+        recipe.cleanup(status)
+    return recipe, final, dict(result.metrics or {})
+
+
+def main(argv: list[str] | None = None) -> Path:
+    config = parse_stage_args(FinetuneConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv)
+    recipe, final, metrics = run_finetune(config)
+    print(f"finetune: checkpoint {final} after {int(metrics.get('samples', 0))} samples "
+          f"(MLflow run {recipe.tracker.run_id})", file=sys.stderr)
+    return final
+
+
+if __name__ == "__main__":
+    main()
