@@ -28,9 +28,13 @@ test: install
 	SDL_VIDEODRIVER=dummy $(PY) -m pytest -q $(ARGS)
 
 bench: install
+	$(PY) -m pip install --quiet -e ".[test,bench]"
 	$(PY) benchmarks/sim_throughput.py
 	$(PY) benchmarks/env_settings.py
 	$(PY) benchmarks/vla_throughput.py
+	$(PY) benchmarks/rl_throughput.py
+	$(PY) benchmarks/scale_sim.py
+	$(PY) benchmarks/vs_sb3.py
 
 clean:
 	rm -rf $(VENV) runs mlflow.db

@@ -95,9 +95,9 @@ class FinetuneConfig:
             if getattr(self, key) < (0 if key == "max_failures" else 1):
                 raise ConfigError(f"config key '{key}': must be >= {0 if key == 'max_failures' else 1}, "
                                   f"got {getattr(self, key)}")
+        self.policy.validate()
         self.env.action_space = self.policy.action_space  # one switch for the action-space ablation
         self.env.validate()
-        self.policy.validate()
         self.simulators.validate()
         self.preemption.validate()
         self.cluster.validate()
@@ -142,11 +142,14 @@ def episode_sums(episodes) -> list[float]:
 def simulator_seconds(before: list[dict], after: list[dict]) -> tuple[float, float]:
     """(stepping seconds, wall seconds) summed over actors between two ``pool.timing()`` calls.
 
-    A restarted actor's counters start again from 0: its delta is then its new totals.
+    A restarted actor's counters start again from 0: its delta is then its new totals. An actor that
+    was down at the second call (None) is left out of this update's figure.
     """
     busy = wall = 0.0
     for old, new in zip(before, after):
-        restarted = new["uptime_s"] < old["uptime_s"]
+        if new is None:
+            continue
+        restarted = old is None or new["uptime_s"] < old["uptime_s"]
         busy += new["env_seconds"] - (0.0 if restarted else old["env_seconds"])
         wall += new["uptime_s"] - (0.0 if restarted else old["uptime_s"])
     return busy, wall

@@ -31,12 +31,13 @@ def test_sim_demo_rejects_a_bad_key_before_starting_ray(tmp_path):
     assert "Started a local Ray instance" not in proc.stderr
 
 
-def test_full_pipeline_runs_prep_then_pretrain(tmp_path):
+def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tmp_path):
     # The default output paths and MLflow store are relative (as in `make run`): Ray tasks and Ray
     # Train workers run elsewhere, so this checks they all land under the job's working directory.
     proc = subprocess.run(
         [sys.executable, str(ROOT / "pipelines/full.py"), "prep.num_routes=2", "prep.max_steps_per_route=30",
-         "pretrain.epochs=1"],
+         "pretrain.epochs=1", "finetune.total_samples=128", "finetune.ppo.total_batch=64",
+         "finetune.ppo.minibatch=16"],
         cwd=tmp_path, capture_output=True, text=True, timeout=600,
         env={**__import__("os").environ, "RAY_AUTH_MODE": "disabled", "SDL_VIDEODRIVER": "dummy"},
     )
@@ -46,6 +47,8 @@ def test_full_pipeline_runs_prep_then_pretrain(tmp_path):
     assert Path(summary["pretrain_checkpoint"]).is_file()
     assert (tmp_path / "runs" / "data" / "manifest.json").is_file() and (tmp_path / "mlflow.db").is_file()
     assert summary["splits"]["train"]["samples"] > 0 and summary["splits"]["val"]["samples"] > 0
+    assert Path(summary["finetuned_checkpoint"]) == tmp_path / "runs" / "finetune" / "finetuned.pt"
+    assert summary["finetune_samples"] == 128
 
 
 def test_full_pipeline_validates_every_stage_before_work(tmp_path):
@@ -53,3 +56,7 @@ def test_full_pipeline_validates_every_stage_before_work(tmp_path):
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "preset" in proc.stderr
     assert not (tmp_path / "runs").exists()  # nothing was written
+    proc = subprocess.run([sys.executable, str(ROOT / "pipelines/full.py"), "finetune.ppo.total_batch=510"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "ppo.total_batch" in proc.stderr
+    assert not (tmp_path / "runs").exists()

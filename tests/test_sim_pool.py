@@ -212,6 +212,9 @@ def test_killed_actor_reports_lost_episodes_and_recovers(ray_cluster, make_pool)
         pool.step([0] * 4)
     old_pids = pool.pids()
     os.kill(old_pids[0], signal.SIGKILL)  # actor 0 dies mid-episode
+    timing = pool.timing()  # monitoring a dead actor gives None (or its restarted self), never an error
+    assert timing[0] is None or timing[0]["steps"] == 0
+    assert timing[1]["steps"] == 4
 
     batch = pool.step([0] * 4)
     assert batch.lost_episodes == [

@@ -686,9 +686,21 @@ class SimulatorPool:
         """OS process id of each actor."""
         return self._call_all("pid")
 
-    def timing(self) -> list[dict[str, float]]:
-        """Per-actor cumulative env time (see ``SimulatorHost.timing``)."""
-        return self._call_all("timing")
+    def timing(self) -> list[dict[str, float] | None]:
+        """Per-actor cumulative env time (see ``SimulatorHost.timing``); None for an actor that is down.
+
+        Monitoring must not turn a simulator crash into a failure: a dead or restarting actor gives None
+        here, and the next step reports its episodes lost and recovers it.
+        """
+        self._require_open()
+        refs = [actor.timing.remote() for actor in self._actors]
+        replies: list[dict[str, float] | None] = []
+        for ref in refs:
+            try:
+                replies.append(ray.get(ref, timeout=self.config.step_timeout_s))
+            except (RayActorError, ActorUnavailableError, GetTimeoutError):
+                replies.append(None)
+        return replies
 
     def close(self) -> None:
         """Kill all actors (no restart). Safe to call twice."""

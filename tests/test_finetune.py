@@ -1,0 +1,211 @@
+"""Stage finetune: config validation, a smoke run on the 3-node cluster (placement by tag, MLflow, the
+checkpoint reloads and drives), resume from the sample counter, and a simulator killed mid-run."""
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import ray
+import torch
+from mlflow.tracking import MlflowClient
+
+from clear.config import ConfigError, load_config
+from clear.models.checkpoint import save_checkpoint
+from clear.models.policy_checkpoint import load_policy_checkpoint
+from clear.models.vla import VLAConfig, build_tokenizer, build_vla
+from pipelines.finetune import (DEFAULT_CONFIG, FINETUNED_FILE, SCALING_LADDER, TRAIN_STATE_FILE, FinetuneConfig,
+                                run_finetune, simulator_seconds)
+
+PAPER_CONFIG = Path(DEFAULT_CONFIG).with_name("finetune_paper.yaml")
+
+
+def _config(overrides):
+    return load_config(FinetuneConfig, DEFAULT_CONFIG, overrides)
+
+
+# --- config ------------------------------------------------------------------------------------------
+def test_paper_config_and_scaling_ladder():
+    paper = load_config(FinetuneConfig, PAPER_CONFIG, [])
+    assert (paper.num_learners, paper.simulators.num_actors, paper.simulators.num_gpus_per_actor) == (8, 64, 0.5)
+    assert (paper.ppo.total_batch, paper.ppo.minibatch, paper.total_samples) == (16384, 4096, 100_000_000)
+    assert paper.rollout_steps == 256 and paper.envs_per_learner == 8
+    assert paper.cluster.simulator_resource == "accelerator_type:V100"
+    for point, (samples, total, mini) in SCALING_LADDER.items():
+        config = load_config(FinetuneConfig, PAPER_CONFIG, [f"scaling_point={point}"])
+        assert (config.total_samples, config.ppo.total_batch, config.ppo.minibatch) == (samples, total, mini)
+    ablation = _config(["policy.action_space=control"])
+    assert ablation.env.action_space == "control"  # one switch for the action-space ablation
+
+
+@pytest.mark.parametrize("override, key", [
+    (["scaling_point=20M"], "scaling_point"),
+    (["ppo.total_batch=510", "ppo.minibatch=255"], "ppo.total_batch"),
+    (["num_learners=2", "ppo.total_batch=512"], "simulators.num_actors"),
+    (["rollout_groups=3"], "rollout_groups"),
+    (["policy.action_space=steer"], "policy.action_space"),
+    (["preemption.threshold=1.5"], "preemption.threshold"),
+    (["ppo.minibatch=100"], "minibatch"),
+])
+def test_bad_config_names_the_key(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        _config(override)
+
+
+def test_simulator_seconds_survive_an_actor_restart():
+    before = [{"env_seconds": 5.0, "uptime_s": 10.0}, {"env_seconds": 4.0, "uptime_s": 10.0}]
+    after = [{"env_seconds": 8.0, "uptime_s": 14.0}, {"env_seconds": 1.0, "uptime_s": 2.0}]  # 2nd restarted
+    assert simulator_seconds(before, after) == (3.0 + 1.0, 4.0 + 2.0)
+    assert simulator_seconds(before, [after[0], None]) == (3.0, 4.0)  # actor 2 down at the second look
+
+
+# --- runs on the cluster -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def vla_checkpoint(tmp_path_factory):
+    """A tiny random VLA checkpoint (finetuning works from any pretrain checkpoint)."""
+    torch.manual_seed(0)
+    config = VLAConfig()
+    tokenizer = build_tokenizer(config, ["Follow the lane. Target speed 20 m/s."])
+    path = tmp_path_factory.mktemp("vla") / "vla.pt"
+    save_checkpoint(path, build_vla(config, tokenizer), tokenizer, extra={"dataset_hash": "test"})
+    return path
+
+
+def _overrides(root, vla_checkpoint, **extra):
+    settings = {"pretrain_checkpoint": vla_checkpoint, "output_dir": root / "out",
+                "tracking.tracking_uri": f"sqlite:///{root / 'mlflow.db'}", "tracking.artifact_root": root / "art",
+                "ppo.total_batch": 64, "ppo.minibatch": 16, "ppo.epochs": 2, "total_samples": 128,
+                "checkpoint_every": 1, "simulators.step_timeout_s": 60, "simulators.restart_timeout_s": 120,
+                "policy.hidden": 32}
+    settings.update(extra)
+    return [f"{key}={value}" for key, value in settings.items()]
+
+
+def _history(recipe, key):
+    client = MlflowClient(tracking_uri=recipe.tracker.uri)
+    return sorted((m.step, m.value) for m in client.get_metric_history(recipe.tracker.run_id, key))
+
+
+@pytest.fixture(scope="module")
+def smoke_run(ray_cluster, vla_checkpoint, tmp_path_factory):
+    root = tmp_path_factory.mktemp("finetune")
+    recipe, final, metrics = run_finetune(_config(_overrides(root, vla_checkpoint)))
+    return recipe, final, metrics, root
+
+
+def test_smoke_finetune_places_by_tag_logs_and_saves_a_policy(smoke_run, ray_cluster):
+    recipe, final, metrics, _ = smoke_run
+    assert metrics["samples"] == 128 and metrics["update"] == 2
+    client = MlflowClient(tracking_uri=recipe.tracker.uri)
+    run = client.get_run(recipe.tracker.run_id)
+    assert run.info.status == "FINISHED"
+    assert run.data.tags["rank0_node_id"] == ray_cluster.learner_node_id
+    assert run.data.tags["simulator_node_ids"] == ray_cluster.sim_node_id
+    assert run.data.params["ppo.total_batch"] == "64" and run.data.tags["action_space"] == "waypoint"
+    assert [step for step, _ in _history(recipe, "samples")] == [64, 128]  # x-axis: the sample counter
+    for key in ("ppo/approx_kl", "ppo/clipfrac", "ppo/entropy", "ppo/explained_variance", "ppo/value_loss",
+                "ppo/policy_loss", "sps", "sim_utilization", "sim_utilization_rollout", "vla_seconds"):
+        assert len(_history(recipe, key)) == 2, key
+    assert 0 < _history(recipe, "sim_utilization")[-1][1] <= 1
+    assert _history(recipe, "episode/route_completion")  # untrained policies end episodes within 128 steps
+    artifacts = [a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")]
+    assert "checkpoints/finetuned.pt" in artifacts and "checkpoints/update_000002" in artifacts
+
+    policy, payload = load_policy_checkpoint(final)
+    assert payload["extra"]["samples"] == 128 and payload["env"]["anchors_x"] == [5.0, 10.0, 15.0, 20.0]
+    from clear.envs import make_env
+
+    env = make_env(suite="train")
+    obs, _ = env.reset(seed=0)
+    features = policy.encode([obs])
+    action, _, _ = policy.act(features)
+    command = policy.env_actions(features, torch.zeros_like(action))[0]
+    # A zero residual executes the frozen VLA's own plan u_hat.
+    np.testing.assert_allclose(command, features["base_plan"][0].clamp(
+        torch.tensor([-8.0] * 4 + [0.0]), torch.tensor([8.0] * 4 + [35.0])).numpy(), rtol=1e-6)
+    assert env.action_space.contains(policy.env_actions(features, action)[0])
+
+
+def test_resume_continues_the_sample_counter_and_optimizer(smoke_run, vla_checkpoint):
+    recipe, _, _, root = smoke_run
+    resumed, final, metrics = run_finetune(_config(_overrides(root, vla_checkpoint, total_samples=256)))
+    assert metrics["samples"] == 256 and metrics["update"] == 4
+    assert [step for step, _ in _history(resumed, "samples")] == [192, 256]  # updates 3 and 4 only
+    state_dir = Path(root / "out" / "ray_train" / "finetune")
+    latest = max((p for p in state_dir.glob("checkpoint_*") if p.is_dir()), key=lambda p: p.stat().st_mtime)
+    state = torch.load(latest / TRAIN_STATE_FILE, weights_only=True)
+    assert state["counters"]["samples"] == 256
+    adam_steps = state["optimizer"]["state"][0]["step"]
+    assert int(adam_steps) == 4 * 2 * 4  # 4 updates x 2 epochs x 64/16 minibatches: none restarted from 0
+    assert (root / "out" / FINETUNED_FILE).is_file()
+
+
+def _kill_first_simulator_after(delay_s: float, killed: list) -> None:
+    from ray.util.state import list_actors
+
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        alive = list_actors(filters=[("class_name", "=", "SimulatorHost"), ("state", "=", "ALIVE")])
+        if alive:
+            time.sleep(delay_s)
+            import os
+            import signal
+
+            os.kill(alive[0].pid, signal.SIGKILL)  # the actor runs on this machine (local cluster)
+            killed.append(alive[0].pid)
+            return
+        time.sleep(0.2)
+
+
+def test_killed_simulator_mid_run_is_survived_with_exact_sample_accounting(ray_cluster, vla_checkpoint,
+                                                                           tmp_path_factory):
+    root = tmp_path_factory.mktemp("finetune_fault")
+    killed: list = []
+    killer = threading.Thread(target=_kill_first_simulator_after, args=(3.0, killed), daemon=True)
+    killer.start()
+    recipe, _, metrics = run_finetune(_config(_overrides(root, vla_checkpoint, total_samples=960,
+                                                         run_name="fault")))
+    killer.join(timeout=5)
+    assert killed, "the simulator actor was never seen alive"
+    assert metrics["lost_episodes"] >= 1 and metrics["dropped_steps"] >= 1
+    # Every env step is either trained on or dropped; the counter counts trained samples only.
+    assert metrics["env_steps"] == metrics["samples"] + metrics["dropped_steps"]
+    assert metrics["env_steps"] == 64 * metrics["update"]  # one learner: no preemption, full rollouts
+    assert metrics["samples"] >= 960
+    assert MlflowClient(tracking_uri=recipe.tracker.uri).get_run(recipe.tracker.run_id).info.status == "FINISHED"
+    assert ray.is_initialized()
+
+
+def _kill_learner_after_first_checkpoint(storage: Path, killed: list) -> None:
+    import os
+    import signal
+
+    from ray.util.state import list_actors
+
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        if any(p.is_dir() for p in storage.glob("*/checkpoint_*")):
+            alive = list_actors(filters=[("class_name", "=", "RayTrainWorker"), ("state", "=", "ALIVE")])
+            if alive:
+                os.kill(alive[0].pid, signal.SIGKILL)
+                killed.append(alive[0].pid)
+                return
+        time.sleep(0.2)
+
+
+def test_killed_learner_restarts_from_the_latest_checkpoint(ray_cluster, vla_checkpoint, tmp_path_factory):
+    root = tmp_path_factory.mktemp("finetune_learner_fault")
+    killed: list = []
+    killer = threading.Thread(target=_kill_learner_after_first_checkpoint,
+                              args=(root / "out" / "ray_train", killed), daemon=True)
+    killer.start()
+    recipe, final, metrics = run_finetune(_config(_overrides(root, vla_checkpoint, total_samples=384,
+                                                             run_name="learner_fault", max_failures=1)))
+    killer.join(timeout=5)
+    assert killed, "no learner was killed"
+    assert metrics["samples"] == 384 and metrics["update"] == 6  # the counter continued, nothing counted twice
+    steps = [step for step, _ in _history(recipe, "samples")]
+    assert sorted(set(steps)) == [64 * k for k in range(1, 7)]  # an update redone after the restart logs again
+    assert MlflowClient(tracking_uri=recipe.tracker.uri).get_run(recipe.tracker.run_id).info.status == "FINISHED"
+    assert load_policy_checkpoint(final)[1]["extra"]["samples"] == 384
