@@ -78,4 +78,7 @@ def parse_stage_args(schema: type[T], default_config: str | Path, description: s
     parser.add_argument("--config", default=str(default_config), help="YAML config file")
     parser.add_argument("overrides", nargs="*", help="key=value config overrides")
     args = parser.parse_args(argv)
-    return load_config(schema, args.config, args.overrides)
+    try:
+        return load_config(schema, args.config, args.overrides)
+    except ConfigError as error:  # a user mistake: say what is wrong, no traceback
+        parser.exit(2, f"{parser.prog}: config error: {error}\n")

@@ -101,7 +101,7 @@ class FinetuneConfig:
         self.simulators.validate()
         self.preemption.validate()
         self.cluster.validate()
-        self.ppo.validate(self.num_learners)
+        self.ppo.validate(self.num_learners, prefix="ppo.")
         if self.simulators.num_actors % self.num_learners:
             raise ConfigError(f"config key 'simulators.num_actors': {self.simulators.num_actors} simulator actors "
                               f"cannot be split evenly over {self.num_learners} learners")
