@@ -7,10 +7,13 @@ placed by the ``sim`` tag), the double-buffered ``RolloutSampler`` (2 alternatin
 actor-critic, and DDP PPO updates (gloo). The VLA is left out: its cost lands on the learner GPUs at
 scale and is measured by ``vla_throughput.py``.
 
-Prints ONE JSON object: achieved env steps/s during rollouts and end to end (rollouts + updates), the
-ideal 64 x 1000 / step_ms, their ratio (target >= 0.9) and the learners' time split.
+Prints ONE JSON object with one entry per ``--actors`` count (default 16 and the paper's 64): achieved
+env steps/s during rollouts and end to end (rollouts + updates), the ideal actors x 1000 / step_ms, their
+ratio (target >= 0.9 at 64) and the learners' time split. On a machine with few cores the simulator
+processes' own per-call work (Ray task execution, pickling) competes with the learners for CPU; on
+the real cluster the simulators have their own nodes.
 
-    .venv/bin/python benchmarks/scale_sim.py [--actors 64] [--learners 2] [--step-ms 50] [--steps 128] [--rollouts 3]
+    .venv/bin/python benchmarks/scale_sim.py [--actors 16 64] [--learners 2] [--step-ms 50] [--steps 64] [--rollouts 2]
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
@@ -100,53 +104,48 @@ def learner_loop(config: dict) -> None:
             dist.all_reduce(stats)  # sums
             dist.all_reduce(maxima, op=dist.ReduceOp.MAX)
         steps, rollout_s_sum, wait_s, act_s, encode_s, update_s, _ = stats.tolist()
-        ray.train.report({"env_steps": steps, "rollout_seconds_max": maxima[1].item() / config["rollouts"],
+        summary = {"env_steps": steps, "rollout_seconds_max": maxima[1].item() / config["rollouts"],
                           "loop_seconds_max": maxima[6].item(), "wait_share": wait_s / rollout_s_sum,
                           "act_share": act_s / rollout_s_sum, "encode_share": encode_s / rollout_s_sum,
                           "update_seconds_mean": update_s / world / config["rollouts"],
-                          "actors_per_learner": float(actors)})
+                   "actors_per_learner": float(actors)}
+        if rank == 0:  # Ray Train V2 keeps metrics only next to checkpoints: hand them over in a file
+            Path(config["result_path"]).write_text(json.dumps(summary))
+        ray.train.report(summary)
     finally:
         pool.close()
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--actors", type=int, default=64)
-    parser.add_argument("--learners", type=int, default=2)
-    parser.add_argument("--step-ms", type=float, default=50.0)
-    parser.add_argument("--steps", type=int, default=128, help="rollout steps per env per update (T)")
-    parser.add_argument("--rollouts", type=int, default=3, help="measured rollouts (after one warm-up)")
-    args = parser.parse_args()
-    if args.actors % args.learners:
-        raise SystemExit(f"--actors {args.actors} must be divisible by --learners {args.learners}")
+def measure(actors: int, learners: int, step_ms: float, steps: int, rollouts: int) -> dict:
+    """One embedded Ray instance, ``learners`` Ray Train workers driving ``actors`` sleeping simulators."""
+    import tempfile
 
     from ray.train import RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
-    ray.init(address="local", num_cpus=2, resources={"sim": args.actors, "learner": args.learners},
+    ray.init(address="local", num_cpus=2, resources={"sim": actors, "learner": learners},
              include_dashboard=True, dashboard_host="127.0.0.1", logging_level="WARNING")
     started = time.perf_counter()
     try:
-        import tempfile
-
         with tempfile.TemporaryDirectory() as storage:
+            result_path = Path(storage) / "result.json"
             trainer = TorchTrainer(
                 learner_loop,
-                train_loop_config={"actors": args.actors, "step_ms": args.step_ms, "steps": args.steps,
-                                   "rollouts": args.rollouts},
-                scaling_config=ScalingConfig(num_workers=args.learners,
-                                             resources_per_worker={"CPU": 2 / args.learners / 2, "learner": 1}),
+                train_loop_config={"actors": actors, "step_ms": step_ms, "steps": steps, "rollouts": rollouts,
+                                   "result_path": str(result_path)},
+                scaling_config=ScalingConfig(num_workers=learners,
+                                             resources_per_worker={"CPU": 1 / learners, "learner": 1}),
                 run_config=RunConfig(name="scale_sim", storage_path=storage))
-            metrics = trainer.fit().metrics
+            trainer.fit()
+            metrics = json.loads(result_path.read_text())
     finally:
         ray.shutdown()
-    ideal = args.actors * 1000.0 / args.step_ms
-    rollout_rate = args.actors * args.steps / metrics["rollout_seconds_max"]
+    ideal = actors * 1000.0 / step_ms
+    rollout_rate = actors * steps / metrics["rollout_seconds_max"]
     end_to_end = metrics["env_steps"] / metrics["loop_seconds_max"]
-    print(json.dumps({
-        "setup": {"simulator_actors": args.actors, "learners": args.learners, "step_ms": args.step_ms,
-                  "rollout_steps": args.steps, "total_batch": args.steps * args.actors,
-                  "measured_rollouts": args.rollouts, "cpus": os.cpu_count()},
+    return {
+        "setup": {"simulator_actors": actors, "learners": learners, "step_ms": step_ms, "rollout_steps": steps,
+                  "total_batch": steps * actors, "measured_rollouts": rollouts, "cpus": os.cpu_count()},
         "ideal_steps_per_s": ideal,
         "rollout_steps_per_s": rollout_rate, "rollout_over_ideal": rollout_rate / ideal,
         "end_to_end_steps_per_s": end_to_end, "end_to_end_over_ideal": end_to_end / ideal,
@@ -154,8 +153,26 @@ def main() -> None:
         "learner_time_split": {k: metrics[k] for k in ("wait_share", "act_share", "encode_share")},
         "update_seconds_mean": metrics["update_seconds_mean"],
         "total_wall_s_incl_startup": time.perf_counter() - started,
-    }, indent=2))
-    print("[scale_sim] done", file=sys.stderr)
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--actors", type=int, nargs="+", default=[16, 64],
+                        help="simulator actor counts to measure (the paper's scale is 64)")
+    parser.add_argument("--learners", type=int, default=2)
+    parser.add_argument("--step-ms", type=float, default=50.0)
+    parser.add_argument("--steps", type=int, default=64, help="rollout steps per env per update (T)")
+    parser.add_argument("--rollouts", type=int, default=2, help="measured rollouts (after one warm-up)")
+    args = parser.parse_args()
+    for actors in args.actors:
+        if actors % args.learners:
+            raise SystemExit(f"--actors {actors} must be divisible by --learners {args.learners}")
+    results = {}
+    for actors in args.actors:
+        print(f"[scale_sim] {actors} simulator actors", file=sys.stderr, flush=True)
+        results[str(actors)] = measure(actors, args.learners, args.step_ms, args.steps, args.rollouts)
+    print(json.dumps(results, indent=2))
 
 
 if __name__ == "__main__":
