@@ -124,7 +124,8 @@ def measure(actors: int, learners: int, step_ms: float, steps: int, rollouts: in
     from ray.train.torch import TorchTrainer
 
     ray.init(address="local", num_cpus=2, resources={"sim": actors, "learner": learners},
-             include_dashboard=True, dashboard_host="127.0.0.1", logging_level="WARNING")
+             include_dashboard=True, dashboard_host="127.0.0.1", logging_level="WARNING",
+             log_to_driver=False)  # keep stdout to the one JSON object (64 actors make the raylet chatty)
     started = time.perf_counter()
     try:
         with tempfile.TemporaryDirectory() as storage:

@@ -9,8 +9,9 @@ ever registered.
 from __future__ import annotations
 
 import dataclasses
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Sequence, TypeVar
+from typing import Any, Iterator, Sequence, TypeVar
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -20,6 +21,15 @@ T = TypeVar("T")
 
 class ConfigError(ValueError):
     """A config file or override does not match its schema (unknown key, wrong type, bad value)."""
+
+
+@contextmanager
+def config_section(prefix: str) -> Iterator[None]:
+    """Validate a nested config so its errors name the full key (e.g. ``finetune.ppo.minibatch``)."""
+    try:
+        yield
+    except ConfigError as error:
+        raise ConfigError(str(error).replace("config key '", f"config key '{prefix}")) from None
 
 
 def describe_config_error(error: OmegaConfBaseException) -> str:

@@ -68,7 +68,8 @@ class FinetuneConfig:
     checkpoint_every: int = 4  # updates between checkpoints (the last update always checkpoints)
     rollout_groups: int = 2  # env groups per learner that alternate (double-buffered sampling)
     seed: int = 0
-    ppo: PPOConfig = field(default_factory=lambda: PPOConfig(total_batch=512, minibatch=128))
+    # lr 1e-3 at this small batch: over 41k local samples it lifted DS 22 -> 39 where 3e-4 gave 22 -> 28.
+    ppo: PPOConfig = field(default_factory=lambda: PPOConfig(total_batch=512, minibatch=128, lr=1e-3))
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     env: DriveEnvConfig = field(default_factory=DriveEnvConfig)  # action_space follows policy.action_space
     simulators: SimPoolConfig = field(default_factory=lambda: SimPoolConfig(num_actors=1, envs_per_actor=4))
@@ -207,6 +208,11 @@ def train_loop_per_worker(loop_config: dict) -> None:
             x /= world
         return x
 
+    # One id per learner-group attempt, shared by its ranks: keys the straggler board (see RolloutBoard).
+    attempt = torch.randint(0, 2**62, (1,), generator=torch.Generator().manual_seed(time.time_ns() % 2**62))
+    if distributed:
+        dist.broadcast(attempt, src=0)
+
     try:
         sampler = RolloutSampler(pool, policy, cfg.rollout_steps, cfg.rollout_groups, cfg.ppo.gamma,
                                  cfg.ppo.gae_lambda)
@@ -219,7 +225,8 @@ def train_loop_per_worker(loop_config: dict) -> None:
             generator = torch.Generator().manual_seed(derive_seed(cfg.seed, 2, rank, update))  # minibatches
             if cfg.ppo.lr_schedule == "linear":
                 optimizer.param_groups[0]["lr"] = cfg.ppo.lr * max(0.0, 1.0 - counters["samples"] / cfg.total_samples)
-            check = StragglerCheck(loop_config["board"], cfg.preemption, world, cfg.rollout_steps, update)
+            check = StragglerCheck(loop_config["board"], cfg.preemption, world, cfg.rollout_steps, update,
+                                   attempt=int(attempt))
             timing_before = pool.timing()
             rollout = sampler.collect(check)
             check.finished()
@@ -263,11 +270,12 @@ def train_loop_per_worker(loop_config: dict) -> None:
             with tempfile.TemporaryDirectory() as folder:
                 if rank == 0:
                     tracker.log_metrics(metrics, step=counters["samples"])
-                    log.info("update %d samples %d sps %.1f return %.3f DS %.1f RC %.1f sim_util %.2f",
-                             counters["update"], counters["samples"], metrics["sps"],
-                             metrics.get("episode/return", float("nan")),
+                    log.info("update %d samples %d sps %.1f return %.3f DS %.1f RC %.1f sim_util %.2f "
+                             "lost episodes %d dropped steps %d", counters["update"], counters["samples"],
+                             metrics["sps"], metrics.get("episode/return", float("nan")),
                              metrics.get("episode/driving_score", float("nan")),
-                             metrics.get("episode/route_completion", float("nan")), metrics["sim_utilization"])
+                             metrics.get("episode/route_completion", float("nan")), metrics["sim_utilization"],
+                             counters["lost_episodes"], counters["dropped_steps"])
                     if last or counters["update"] % cfg.checkpoint_every == 0:
                         torch.save({"agent": {k: v.detach().cpu() for k, v in agent.state_dict().items()},
                                     "optimizer": optimizer.state_dict(), "counters": dict(counters),

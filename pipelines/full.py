@@ -15,7 +15,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from clear.config import ConfigError, parse_stage_args
+from clear.config import ConfigError, config_section, parse_stage_args
 from clear.platform import ClusterConfig, connect, shutdown
 from clear.platform.tracking import TrackingConfig
 from pipelines.prep import PrepConfig, PrepRecipe
@@ -39,15 +39,18 @@ class FullConfig:
         # One cluster and one MLflow store for the whole pipeline; pretrain reads what prep wrote.
         self.prep.cluster = self.pretrain.cluster = self.finetune.cluster = self.cluster
         self.pretrain.tracking = self.finetune.tracking = self.tracking
-        self.prep.validate()
+        with config_section("prep."):
+            self.prep.validate()
         self.pretrain.data_dir = self.prep.output_dir
-        self.pretrain.validate()
+        with config_section("pretrain."):
+            self.pretrain.validate()
         self.finetune.pretrain_checkpoint = str(Path(self.pretrain.output_dir) / CHECKPOINT_FILE)
         model, env = self.pretrain.model, self.finetune.env
         if (model.image_height, model.image_width) != (env.image_height, env.image_width):
             raise ConfigError(f"config key 'finetune.env.image_height/width': {(env.image_height, env.image_width)} "
                               f"differs from the VLA's pretrain.model {(model.image_height, model.image_width)}")
-        self.finetune.validate()
+        with config_section("finetune."):
+            self.finetune.validate()
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -58,5 +58,5 @@ def test_full_pipeline_validates_every_stage_before_work(tmp_path):
     assert not (tmp_path / "runs").exists()  # nothing was written
     proc = subprocess.run([sys.executable, str(ROOT / "pipelines/full.py"), "finetune.simulators.envs_per_actor=6"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "ppo.total_batch" in proc.stderr
+    assert proc.returncode != 0 and "'finetune.ppo.total_batch'" in proc.stderr
     assert not (tmp_path / "runs").exists()

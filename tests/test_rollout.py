@@ -209,6 +209,8 @@ def test_straggler_check_preempts_after_the_threshold(ray_cluster, trace_pool):
     assert not check(9)  # below min_fraction (10 of 40 steps)
     assert check(10)
     assert not StragglerCheck(board, config, world_size=2, num_steps=40, update=1)(20)  # per update
+    # A restarted learner group (new attempt id) does not see its predecessor's counts.
+    assert not StragglerCheck(board, config, world_size=2, num_steps=40, update=0, attempt=1)(20)
     assert not StragglerCheck(None, config, world_size=1, num_steps=40, update=0)(39)  # one learner: off
 
     sampler = RolloutSampler(trace_pool, VectorPolicy(MLPActorCritic(3, 1), np.array([-1.0]), np.array([1.0])),

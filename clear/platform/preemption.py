@@ -38,26 +38,34 @@ class PreemptionConfig:
 
 @ray.remote(num_cpus=0)
 class RolloutBoard:
-    """How many learners have finished the rollout of each update."""
+    """How many learners have finished each rollout, keyed by (learner-group attempt, update).
+
+    The attempt part keeps a learner group restarted after a failure from reading the counts its
+    predecessor left for the same update numbers.
+    """
+
+    KEEP = 8  # rollouts remembered (older keys are dropped in insertion order)
 
     def __init__(self) -> None:
-        self._done: dict[int, int] = {}
+        self._done: dict[str, int] = {}
 
-    def finish(self, update: int) -> int:
-        self._done[update] = self._done.get(update, 0) + 1
-        for old in [u for u in self._done if u < update - 2]:  # keep the board small
-            del self._done[old]
-        return self._done[update]
+    def finish(self, key: str) -> int:
+        self._done[key] = self._done.get(key, 0) + 1
+        while len(self._done) > self.KEEP:
+            del self._done[next(iter(self._done))]
+        return self._done[key]
 
-    def finished(self, update: int) -> int:
-        return self._done.get(update, 0)
+    def finished(self, key: str) -> int:
+        return self._done.get(key, 0)
 
 
 class StragglerCheck:
     """``should_stop(steps_done)`` for one learner's rollout of one update (the sampler's callback)."""
 
-    def __init__(self, board, config: PreemptionConfig, world_size: int, num_steps: int, update: int):
-        self.board, self.config, self.update = board, config, update
+    def __init__(self, board, config: PreemptionConfig, world_size: int, num_steps: int, update: int,
+                 attempt: int = 0):
+        self.board, self.config = board, config
+        self.key = f"{attempt}:{update}"
         self.needed = math.ceil(config.threshold * world_size)
         self.min_steps = max(1, math.ceil(config.min_fraction * num_steps))
         self.active = config.enabled and world_size > 1 and board is not None
@@ -69,9 +77,9 @@ class StragglerCheck:
         self._polls += 1
         if self._polls % self.config.poll_every:
             return False
-        return ray.get(self.board.finished.remote(self.update)) >= self.needed
+        return ray.get(self.board.finished.remote(self.key)) >= self.needed
 
     def finished(self) -> None:
         """Tell the others this learner's rollout is done (preempted or not: it will not collect more)."""
         if self.active:
-            ray.get(self.board.finish.remote(self.update))
+            ray.get(self.board.finish.remote(self.key))
