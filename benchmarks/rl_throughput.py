@@ -154,6 +154,9 @@ def main() -> None:
                     "config": {"envs_per_actor": envs_per_actor, "total_batch": default.ppo.total_batch,
                                "minibatch": default.ppo.minibatch, "epochs": default.ppo.epochs,
                                "samples_per_run": args.samples}}
+    # Ray's driver prints worker and raylet warnings to stdout: keep stdout for the one JSON object.
+    json_out = os.fdopen(os.dup(1), "w")
+    os.dup2(2, 1)
     progress("PPO update cost at 16384 / 4096")
     result["ppo_update"] = ppo_update_cost()
     with tempfile.TemporaryDirectory() as folder:
@@ -173,7 +176,7 @@ def main() -> None:
                  "meets_0p9_of_raw": result["finetune"][str(a)]["sps"] >= 0.9 * result["raw"][str(a)]["steps_per_s"],
                  "meets_95pct_utilization": result["finetune"][str(a)]["sim_utilization"] >= 0.95}
         for a in args.actors}
-    print(json.dumps(result, indent=2))
+    print(json.dumps(result, indent=2), file=json_out, flush=True)
 
 
 if __name__ == "__main__":

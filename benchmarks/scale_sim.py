@@ -169,11 +169,14 @@ def main() -> None:
     for actors in args.actors:
         if actors % args.learners:
             raise SystemExit(f"--actors {actors} must be divisible by --learners {args.learners}")
+    # Ray's driver prints worker and raylet warnings to stdout: keep stdout for the one JSON object.
+    json_out = os.fdopen(os.dup(1), "w")
+    os.dup2(2, 1)
     results = {}
     for actors in args.actors:
         print(f"[scale_sim] {actors} simulator actors", file=sys.stderr, flush=True)
         results[str(actors)] = measure(actors, args.learners, args.step_ms, args.steps, args.rollouts)
-    print(json.dumps(results, indent=2))
+    print(json.dumps(results, indent=2), file=json_out, flush=True)
 
 
 if __name__ == "__main__":

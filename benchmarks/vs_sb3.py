@@ -136,6 +136,9 @@ def main() -> None:
     config = load_config(FinetuneConfig, DEFAULT_CONFIG, [])
     if config.simulators.num_actors * config.simulators.envs_per_actor != NUM_ENVS:
         raise SystemExit(f"the finetune default no longer has {NUM_ENVS} envs; update NUM_ENVS")
+    # Ray's driver prints worker and raylet warnings to stdout: keep stdout for the one JSON object.
+    json_out = os.fdopen(os.dup(1), "w")
+    os.dup2(2, 1)
     with tempfile.TemporaryDirectory() as folder:
         root = Path(folder)
         if args.checkpoint is None:
@@ -152,7 +155,8 @@ def main() -> None:
     print(json.dumps({"num_envs": NUM_ENVS, "total_batch": config.ppo.total_batch, "minibatch": config.ppo.minibatch,
                       "epochs": config.ppo.epochs, "cpus": os.cpu_count(), "clear": ours, "sb3": sb3,
                       "clear_over_sb3": ours["samples_per_s"] / sb3["samples_per_s"],
-                      "meets_target_clear_ge_sb3": ours["samples_per_s"] >= sb3["samples_per_s"]}, indent=2))
+                      "meets_target_clear_ge_sb3": ours["samples_per_s"] >= sb3["samples_per_s"]}, indent=2),
+          file=json_out, flush=True)
 
 
 if __name__ == "__main__":
