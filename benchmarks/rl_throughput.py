@@ -41,6 +41,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from clear.config import load_config  # noqa: E402
+from clear.models.synthetic import save_tiny_random_vla  # noqa: E402
 from clear.models.policies import BASE_PLAN, FEATURES, ResidualWaypointActorCritic  # noqa: E402
 from clear.rl import PPOConfig, ppo_update  # noqa: E402
 from clear.rl.buffer import Batch  # noqa: E402
@@ -74,16 +75,6 @@ def raw_rate(env_config, processes: int, num_envs: int, seconds: float) -> float
     with mp.get_context("spawn").Pool(processes) as pool:
         results = pool.map(_raw_worker, [(env_config, num_envs, seconds, 100 * p) for p in range(processes)])
     return sum(steps / elapsed for steps, elapsed in results)
-
-
-def tiny_checkpoint(folder: Path) -> Path:
-    from clear.models.checkpoint import save_checkpoint
-    from clear.models.vla import VLAConfig, build_tokenizer, build_vla
-
-    torch.manual_seed(0)
-    config = VLAConfig()
-    tokenizer = build_tokenizer(config, ["Follow the lane."])
-    return save_checkpoint(folder / "vla.pt", build_vla(config, tokenizer), tokenizer)
 
 
 def finetune_rate(checkpoint: Path, actors: int, samples: int, root: Path) -> dict:
@@ -161,7 +152,7 @@ def main() -> None:
     result["ppo_update"] = ppo_update_cost()
     with tempfile.TemporaryDirectory() as folder:
         root = Path(folder)
-        checkpoint = args.checkpoint or tiny_checkpoint(root)
+        checkpoint = args.checkpoint or save_tiny_random_vla(root / "vla.pt")
         result["vla_checkpoint"] = "tiny random" if args.checkpoint is None else str(args.checkpoint)
         result["raw"], result["finetune"] = {}, {}
         for actors in args.actors:

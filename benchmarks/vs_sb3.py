@@ -131,6 +131,7 @@ def main() -> None:
     parser.add_argument("--checkpoint", type=Path, default=None, help="VLA checkpoint (default: tiny random)")
     args = parser.parse_args()
     from clear.config import load_config
+    from clear.models.synthetic import save_tiny_random_vla
     from pipelines.finetune import DEFAULT_CONFIG, FinetuneConfig
 
     config = load_config(FinetuneConfig, DEFAULT_CONFIG, [])
@@ -141,13 +142,7 @@ def main() -> None:
     os.dup2(2, 1)
     with tempfile.TemporaryDirectory() as folder:
         root = Path(folder)
-        if args.checkpoint is None:
-            sys.path.insert(0, str(Path(__file__).parent))
-            from rl_throughput import tiny_checkpoint
-
-            checkpoint = tiny_checkpoint(root)
-        else:
-            checkpoint = args.checkpoint
+        checkpoint = args.checkpoint or save_tiny_random_vla(root / "vla.pt")
         print("[vs_sb3] CLEAR finetune", file=sys.stderr, flush=True)
         ours = run_clear(checkpoint, args.samples, root)
         print("[vs_sb3] stable-baselines3 PPO", file=sys.stderr, flush=True)

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import shutil
 import sys
 import tempfile
 import time
@@ -32,11 +31,12 @@ from pathlib import Path
 
 import torch
 
-from clear.config import ConfigError, config_hash, parse_stage_args, to_dict
+from clear.config import ConfigError, config_hash, config_section, parse_stage_args, to_dict
 from clear.envs.drive_env import DriveEnvConfig
 from clear.models.acting import PolicyConfig
 from clear.platform import ClusterConfig, SimPoolConfig, connect, shutdown
 from clear.platform.preemption import PreemptionConfig
+from clear.platform.learner_group import export_checkpoint_file, fit_learner_group
 from clear.platform.tracking import Tracker, TrackingConfig, resolve_tracking_uri
 from clear.rl.ppo import PPOConfig
 
@@ -102,7 +102,8 @@ class FinetuneConfig:
         self.simulators.validate()
         self.preemption.validate()
         self.cluster.validate()
-        self.ppo.validate(self.num_learners, prefix="ppo.")
+        with config_section("ppo."):
+            self.ppo.validate(self.num_learners)
         if self.simulators.num_actors % self.num_learners:
             raise ConfigError(f"config key 'simulators.num_actors': {self.simulators.num_actors} simulator actors "
                               f"cannot be split evenly over {self.num_learners} learners")
@@ -164,12 +165,12 @@ def train_loop_per_worker(loop_config: dict) -> None:
 
     from clear.envs import DriveEnvFactory
     from clear.models.acting import FrozenVLAPolicy, build_actor_critic
-    from clear.models.checkpoint import load_checkpoint, read_checkpoint
+    from clear.models.checkpoint import model_from_payload, read_checkpoint
     from clear.models.policy_checkpoint import save_policy_checkpoint
     from clear.platform import SimulatorPool, derive_seed
     from clear.platform.preemption import StragglerCheck
     from clear.platform.sampler import RolloutSampler
-    from clear.rl.ppo import ppo_update
+    from clear.rl.ppo import learning_rate, ppo_update
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg: FinetuneConfig = loop_config["config"]
@@ -178,7 +179,8 @@ def train_loop_per_worker(loop_config: dict) -> None:
     distributed = world > 1 and dist.is_available() and dist.is_initialized()
     device = ray.train.torch.get_device() if cfg.use_gpu else torch.device("cpu")
 
-    vla, tokenizer, _ = load_checkpoint(cfg.pretrain_checkpoint, map_location=device)
+    vla_payload = read_checkpoint(cfg.pretrain_checkpoint)  # read once: every policy checkpoint embeds it
+    vla, tokenizer, _ = model_from_payload(vla_payload, cfg.pretrain_checkpoint, map_location=device)
     env = cfg.env
     agent = build_actor_critic(cfg.policy, vla.feature_dim, env.anchors_x, env.lateral_limit,
                                (env.min_speed_command, env.max_speed_command)).to(device)
@@ -201,12 +203,10 @@ def train_loop_per_worker(loop_config: dict) -> None:
         tracker.set_tag("rank0_node_id", ray.get_runtime_context().get_node_id())
         tracker.set_tag("simulator_node_ids", ",".join(sorted(set(pool.placement()))))
 
-    def reduce_mean(x: torch.Tensor) -> torch.Tensor:
-        if distributed:
-            x = x.clone()
-            dist.all_reduce(x)
-            x /= world
-        return x
+    def reduce_mean(x: torch.Tensor) -> torch.Tensor:  # used only when distributed
+        x = x.clone()
+        dist.all_reduce(x)
+        return x / world
 
     # One id per learner-group attempt, shared by its ranks: keys the straggler board (see RolloutBoard).
     attempt = torch.randint(0, 2**62, (1,), generator=torch.Generator().manual_seed(time.time_ns() % 2**62))
@@ -223,8 +223,8 @@ def train_loop_per_worker(loop_config: dict) -> None:
             update = counters["update"]
             torch.manual_seed(derive_seed(cfg.seed, 1, rank, update))  # action sampling
             generator = torch.Generator().manual_seed(derive_seed(cfg.seed, 2, rank, update))  # minibatches
-            if cfg.ppo.lr_schedule == "linear":
-                optimizer.param_groups[0]["lr"] = cfg.ppo.lr * max(0.0, 1.0 - counters["samples"] / cfg.total_samples)
+            # The schedule runs over samples (the paper's budget unit), not update indices.
+            optimizer.param_groups[0]["lr"] = learning_rate(cfg.ppo, counters["samples"], cfg.total_samples)
             check = StragglerCheck(loop_config["board"], cfg.preemption, world, cfg.rollout_steps, update,
                                    attempt=int(attempt))
             timing_before = pool.timing()
@@ -282,7 +282,7 @@ def train_loop_per_worker(loop_config: dict) -> None:
                                     "config": to_dict(cfg)}, Path(folder) / TRAIN_STATE_FILE)
                         save_policy_checkpoint(Path(folder) / FINETUNED_FILE, agent, cfg.policy,
                                                {k: getattr(env, k) for k in ENV_SETTINGS},
-                                               read_checkpoint(cfg.pretrain_checkpoint),
+                                               vla_payload,
                                                extra={k: int(v) for k, v in counters.items()})
                         tracker.log_artifact(Path(folder) / FINETUNED_FILE,
                                              artifact_path=f"checkpoints/update_{counters['update']:06d}")
@@ -327,30 +327,15 @@ class FinetuneRecipe:
                             "pretrain_dataset_hash": str(self.vla_extra.get("dataset_hash", ""))})
 
     def train(self):
-        from ray.train import FailureConfig, RunConfig, ScalingConfig
-        from ray.train.torch import TorchTrainer
-
         cfg = self.config
-        resources = {"CPU": cfg.cpus_per_learner, cfg.cluster.learner_resource: 1}
-        trainer = TorchTrainer(
-            train_loop_per_worker,
-            train_loop_config={"config": cfg, "run_id": self.tracker.run_id, "board": self.board},
-            scaling_config=ScalingConfig(num_workers=cfg.num_learners, use_gpu=cfg.use_gpu,
-                                         resources_per_worker=resources),
-            run_config=RunConfig(name=cfg.run_name, storage_path=str(self.output / "ray_train"),
-                                 failure_config=FailureConfig(max_failures=cfg.max_failures)),
-        )
-        return trainer.fit()
+        return fit_learner_group(
+            train_loop_per_worker, {"config": cfg, "run_id": self.tracker.run_id, "board": self.board},
+            num_workers=cfg.num_learners, use_gpu=cfg.use_gpu, cpus_per_worker=cfg.cpus_per_learner,
+            learner_resource=cfg.cluster.learner_resource, run_name=cfg.run_name,
+            storage_path=self.output / "ray_train", max_failures=cfg.max_failures)
 
     def save_checkpoint(self, result) -> Path:
-        if result.checkpoint is None:
-            raise RuntimeError("finetuning finished without a checkpoint")
-        final = self.output / FINETUNED_FILE
-        self.output.mkdir(parents=True, exist_ok=True)
-        with result.checkpoint.as_directory() as folder:
-            tmp = final.with_name(f".{final.name}.tmp")
-            shutil.copyfile(Path(folder) / FINETUNED_FILE, tmp)
-            tmp.replace(final)
+        final = export_checkpoint_file(result, FINETUNED_FILE, self.output, "finetuning")
         self.tracker.log_artifact(final, artifact_path="checkpoints")
         return final
 

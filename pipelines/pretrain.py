@@ -13,7 +13,6 @@ MLflow. The final VLA checkpoint rebuilds its model from the config stored insid
 from __future__ import annotations
 
 import math
-import shutil
 import sys
 import tempfile
 from dataclasses import dataclass, field
@@ -28,6 +27,7 @@ from clear.data.shards import Sample, load_split, load_tokenizer_json, read_mani
 from clear.envs.open_loop import open_loop_metrics
 from clear.models.vla import VLAConfig
 from clear.platform import ClusterConfig, connect, shutdown
+from clear.platform.learner_group import export_checkpoint_file, fit_learner_group
 from clear.platform.tracking import Tracker, TrackingConfig, resolve_tracking_uri
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "pretrain.yaml"
@@ -239,31 +239,16 @@ class PretrainRecipe:
                             "config_hash": config_hash(self.config)})
 
     def train(self):
-        from ray.train import FailureConfig, RunConfig, ScalingConfig
-        from ray.train.torch import TorchTrainer
-
         cfg = self.config
-        resources = {"CPU": cfg.cpus_per_worker, cfg.cluster.learner_resource: 1}
-        trainer = TorchTrainer(
+        return fit_learner_group(
             train_loop_per_worker,
-            train_loop_config={"config": cfg, "run_id": self.tracker.run_id,
-                               "dataset_hash": self.manifest["config_hash"]},
-            scaling_config=ScalingConfig(num_workers=cfg.num_workers, use_gpu=cfg.use_gpu,
-                                         resources_per_worker=resources),
-            run_config=RunConfig(name=cfg.run_name, storage_path=str(self.output / "ray_train"),
-                                 failure_config=FailureConfig(max_failures=cfg.max_failures)),
-        )
-        return trainer.fit()
+            {"config": cfg, "run_id": self.tracker.run_id, "dataset_hash": self.manifest["config_hash"]},
+            num_workers=cfg.num_workers, use_gpu=cfg.use_gpu, cpus_per_worker=cfg.cpus_per_worker,
+            learner_resource=cfg.cluster.learner_resource, run_name=cfg.run_name,
+            storage_path=self.output / "ray_train", max_failures=cfg.max_failures)
 
     def save_checkpoint(self, result) -> Path:
-        if result.checkpoint is None:
-            raise RuntimeError("pretraining finished without a checkpoint")
-        final = self.output / CHECKPOINT_FILE
-        self.output.mkdir(parents=True, exist_ok=True)
-        with result.checkpoint.as_directory() as folder:
-            tmp = final.with_name(f".{final.name}.tmp")
-            shutil.copyfile(Path(folder) / CHECKPOINT_FILE, tmp)
-            tmp.replace(final)
+        final = export_checkpoint_file(result, CHECKPOINT_FILE, self.output, "pretraining")
         self.tracker.log_artifact(final, artifact_path="checkpoints")
         return final
 

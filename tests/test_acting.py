@@ -10,15 +10,12 @@ from clear.models.acting import FrozenVLAPolicy, PolicyConfig, build_actor_criti
 from clear.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from clear.models.policies import BASE_PLAN, FEATURES
 from clear.models.policy_checkpoint import load_policy_checkpoint, save_policy_checkpoint
-from clear.models.vla import VLAConfig, build_tokenizer, build_vla
+from clear.models.synthetic import tiny_random_vla
 
 
 @pytest.fixture(scope="module")
 def vla_and_tokenizer():
-    torch.manual_seed(0)
-    config = VLAConfig()
-    tokenizer = build_tokenizer(config, ["Follow the lane."])
-    return build_vla(config, tokenizer), tokenizer
+    return tiny_random_vla(seed=0)
 
 
 def _policy(vla_and_tokenizer, action_space):

@@ -12,9 +12,8 @@ import torch
 from mlflow.tracking import MlflowClient
 
 from clear.config import ConfigError, load_config
-from clear.models.checkpoint import save_checkpoint
 from clear.models.policy_checkpoint import load_policy_checkpoint
-from clear.models.vla import VLAConfig, build_tokenizer, build_vla
+from clear.models.synthetic import save_tiny_random_vla
 from pipelines.finetune import (DEFAULT_CONFIG, FINETUNED_FILE, SCALING_LADDER, TRAIN_STATE_FILE, FinetuneConfig,
                                 run_finetune, simulator_seconds)
 
@@ -64,12 +63,8 @@ def test_simulator_seconds_survive_an_actor_restart():
 @pytest.fixture(scope="module")
 def vla_checkpoint(tmp_path_factory):
     """A tiny random VLA checkpoint (finetuning works from any pretrain checkpoint)."""
-    torch.manual_seed(0)
-    config = VLAConfig()
-    tokenizer = build_tokenizer(config, ["Follow the lane. Target speed 20 m/s."])
-    path = tmp_path_factory.mktemp("vla") / "vla.pt"
-    save_checkpoint(path, build_vla(config, tokenizer), tokenizer, extra={"dataset_hash": "test"})
-    return path
+    return save_tiny_random_vla(tmp_path_factory.mktemp("vla") / "vla.pt",
+                                texts=("Follow the lane. Target speed 20 m/s.",), extra={"dataset_hash": "test"})
 
 
 def _overrides(root, vla_checkpoint, **extra):

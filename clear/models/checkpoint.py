@@ -71,23 +71,35 @@ def save_checkpoint(path: str | Path, model: DrivingVLA, tokenizer, extra: dict 
     return path
 
 
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """The raw checkpoint dict (``weights_only=True``), with clear errors naming the file."""
+def load_payload(path: str | Path, expected_format: str, what: str) -> dict[str, Any]:
+    """A checkpoint file's dict (``weights_only=True``) of ``expected_format``; errors name the file."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"VLA checkpoint not found: {path}")
+        raise FileNotFoundError(f"{what} checkpoint not found: {path}")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, pickle.UnpicklingError, EOFError, zipfile.BadZipFile, ValueError, OSError) as error:
-        raise CheckpointError(f"cannot read VLA checkpoint {path}: corrupt or not a torch checkpoint "
+        raise CheckpointError(f"cannot read {what} checkpoint {path}: corrupt or not a torch checkpoint "
                               f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+    if not isinstance(payload, dict) or payload.get("format") != expected_format:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-        raise CheckpointError(f"{path} is not a VLA checkpoint (format {found!r}, expected {CHECKPOINT_FORMAT!r})")
+        raise CheckpointError(f"{path} is not a {what} checkpoint (format {found!r}, expected {expected_format!r})")
+    return payload
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The raw checkpoint dict (``weights_only=True``), with clear errors naming the file."""
+    payload = load_payload(path, CHECKPOINT_FORMAT, "VLA")
+    check_vla_payload(payload, str(path))
+    return payload
+
+
+def check_vla_payload(payload: Any, source: str) -> None:
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{source} is not a VLA checkpoint payload (expected {CHECKPOINT_FORMAT!r})")
     missing = [key for key in ("config", "weights", "state_dict", "tokenizer", "extra") if key not in payload]
     if missing:
-        raise CheckpointError(f"VLA checkpoint {path} lacks {missing}")
-    return payload
+        raise CheckpointError(f"VLA checkpoint {source} lacks {missing}")
 
 
 def load_checkpoint(path: str | Path, pretrained_path: str | None = None,
@@ -96,7 +108,17 @@ def load_checkpoint(path: str | Path, pretrained_path: str | None = None,
 
     ``pretrained_path`` overrides the stored one (the base weights live elsewhere on this machine).
     """
-    payload = read_checkpoint(path)
+    return model_from_payload(read_checkpoint(path), str(path), pretrained_path, map_location)
+
+
+def model_from_payload(payload: dict[str, Any], source: str, pretrained_path: str | None = None,
+                       map_location: str | torch.device = "cpu") -> tuple[DrivingVLA, Any, dict]:
+    """``load_checkpoint`` for a payload already read (e.g. the VLA inside a policy checkpoint).
+
+    ``source`` names where the payload came from, for error messages.
+    """
+    check_vla_payload(payload, source)
+    path = source
     values = dict(payload["config"])
     if pretrained_path is not None:
         values["pretrained_path"] = pretrained_path

@@ -13,8 +13,6 @@ Self-describing (nanoGPT style), ``torch.load(weights_only=True)``-loadable, wri
 from __future__ import annotations
 
 import os
-import pickle
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +22,7 @@ from torch import nn
 from clear.atomic import atomic_output
 from clear.config import to_dict
 from clear.models.acting import FrozenVLAPolicy, PolicyConfig, build_actor_critic
-from clear.models.checkpoint import CHECKPOINT_FORMAT, CheckpointError, _check_plain, load_checkpoint
+from clear.models.checkpoint import CheckpointError, _check_plain, check_vla_payload, load_payload, model_from_payload
 
 POLICY_FORMAT = "clear-policy/1"
 
@@ -32,8 +30,7 @@ POLICY_FORMAT = "clear-policy/1"
 def save_policy_checkpoint(path: str | Path, agent: nn.Module, policy_config: PolicyConfig, env_settings: dict,
                            vla_payload: dict, extra: dict | None = None) -> Path:
     """Write the finetuned policy atomically; ``vla_payload`` is ``read_checkpoint(pretrain_path)``."""
-    if vla_payload.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"vla_payload is not a {CHECKPOINT_FORMAT} checkpoint payload")
+    check_vla_payload(vla_payload, "vla_payload")
     extra = dict(extra or {})
     _check_plain(extra, "extra")
     _check_plain(env_settings, "env")
@@ -48,29 +45,14 @@ def save_policy_checkpoint(path: str | Path, agent: nn.Module, policy_config: Po
 
 
 def read_policy_checkpoint(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"policy checkpoint not found: {path}")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, pickle.UnpicklingError, EOFError, zipfile.BadZipFile, ValueError, OSError) as error:
-        raise CheckpointError(f"cannot read policy checkpoint {path}: {type(error).__name__}") from None
-    if not isinstance(payload, dict) or payload.get("format") != POLICY_FORMAT:
-        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-        raise CheckpointError(f"{path} is not a policy checkpoint (format {found!r}, expected {POLICY_FORMAT!r})")
-    return payload
+    return load_payload(path, POLICY_FORMAT, "policy")
 
 
 def load_policy_checkpoint(path: str | Path, pretrained_path: str | None = None,
                            map_location: str | torch.device = "cpu") -> tuple[FrozenVLAPolicy, dict]:
     """(policy ready to act, payload); the VLA is rebuilt from the payload it carries."""
     payload = read_policy_checkpoint(path)
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as folder:  # load_checkpoint reads a file: reuse its checks
-        vla_file = Path(folder) / "vla.pt"
-        torch.save(payload["vla"], vla_file)
-        vla, tokenizer, _ = load_checkpoint(vla_file, pretrained_path, map_location)
+    vla, tokenizer, _ = model_from_payload(payload["vla"], f"{path} (its VLA)", pretrained_path, map_location)
     config = PolicyConfig(**payload["policy_config"])
     env = payload["env"]
     agent = build_actor_critic(config, vla.feature_dim, env["anchors_x"], env["lateral_limit"],

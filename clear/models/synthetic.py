@@ -20,3 +20,24 @@ def synthetic_observation(rng: np.random.Generator, index: int, speed: float | N
         "prompt": (f"Current speed: {speed:.1f} m/s. Speed limit: 90 km/h. Command: {COMMANDS[command]}. "
                    "What should the ego vehicle do next?"),
     }
+
+
+def tiny_random_vla(seed: int = 0, texts: tuple[str, ...] = ("Follow the lane.",)):
+    """(model, tokenizer): the tiny VLA preset with seeded random weights, for runs that need any VLA."""
+    import torch
+
+    from clear.models.vla import VLAConfig, build_tokenizer, build_vla
+
+    torch.manual_seed(seed)
+    config = VLAConfig()
+    tokenizer = build_tokenizer(config, list(texts))
+    return build_vla(config, tokenizer), tokenizer
+
+
+def save_tiny_random_vla(path, seed: int = 0, texts: tuple[str, ...] = ("Follow the lane.",),
+                         extra: dict | None = None):
+    """Write ``tiny_random_vla``'s checkpoint to ``path`` (finetuning works from any VLA checkpoint)."""
+    from clear.models.checkpoint import save_checkpoint
+
+    model, tokenizer = tiny_random_vla(seed, texts)
+    return save_checkpoint(path, model, tokenizer, extra=extra)

@@ -94,7 +94,11 @@ class _Group:
     episode_return: np.ndarray | None = None
     episode_length: np.ndarray | None = None
     pending: tuple[Tensor, Tensor, Tensor] | None = None  # (actions, logprobs, values) of the step in flight
-    steps: int = 0
+
+    @property
+    def steps(self) -> int:
+        """Steps recorded in the current rollout."""
+        return 0 if self.buffer is None else self.buffer.step
 
 
 class RolloutSampler:
@@ -142,10 +146,9 @@ class RolloutSampler:
         episodes: list[FinishedEpisode] = []
         lost = 0
         for group in self.groups:
-            group.steps = 0
             group.episode_start[:] = -1  # every episode in flight began before this rollout
-            self._ensure_buffer(group)
-            group.buffer.reset()
+            if group.buffer is not None:
+                group.buffer.reset()
         for group in self.groups:
             self._submit(group, timers)
         active = list(self.groups)
@@ -178,15 +181,13 @@ class RolloutSampler:
 
     # --- one group step ------------------------------------------------------------------------------
 
-    def _ensure_buffer(self, group: _Group) -> None:
+    def _ensure_buffer(self, group: _Group, act_dim: int) -> None:
+        """Allocate the group's storage on its first step, once feature and action sizes are known."""
         if group.buffer is not None:
             return
         spec = map_obs(group.features, lambda x: tuple(x.shape[1:]))
         dtype = next(iter(group.features.values())).dtype if isinstance(group.features, dict) else group.features.dtype
-        with torch.no_grad():
-            actions, _, _ = self.policy.act(group.features)  # only for the action size
-        group.buffer = RolloutBuffer(self.num_steps, len(group.env_indices), spec, int(actions.shape[-1]),
-                                     obs_dtype=dtype)
+        group.buffer = RolloutBuffer(self.num_steps, len(group.env_indices), spec, act_dim, obs_dtype=dtype)
 
     def _submit(self, group: _Group, timers: dict[str, float]) -> None:
         """Sample actions for the group's current observations and start its simulators stepping."""
@@ -195,6 +196,7 @@ class RolloutSampler:
             actions, logprobs, values = self.policy.act(group.features)
             env_actions = self.policy.env_actions(group.features, actions)
         timers["act"] += time.perf_counter() - began
+        self._ensure_buffer(group, int(actions.shape[-1]))
         group.pending = (actions, logprobs, values)
         m = self.pool.envs_per_group
         for k, q in enumerate(group.pool_groups):
@@ -207,7 +209,6 @@ class RolloutSampler:
         t = group.buffer.step
         group.buffer.add(group.features, actions, logprobs, values, torch.as_tensor(step.rewards, dtype=torch.float32),
                          torch.as_tensor(step.terminated), torch.as_tensor(step.truncated))
-        group.steps += 1
         began = time.perf_counter()
         truncated = np.flatnonzero(step.truncated & ~step.lost)
         if truncated.size:  # bootstrap from the episode's true final observation, not the reset one

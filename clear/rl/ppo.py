@@ -57,41 +57,41 @@ class PPOConfig:
     target_kl: float | None = None  # stop the update's epochs once the epoch's mean approx_kl exceeds it
     norm_adv: bool = True  # normalize advantages per (learner-local) minibatch, as CleanRL
 
-    def validate(self, world_size: int = 1, prefix: str = "") -> None:
-        """Raise ConfigError naming the first bad key (``prefix`` names where the PPO config sits, e.g. "ppo.")."""
+    def validate(self, world_size: int = 1) -> None:
+        """Raise ConfigError naming the first bad key."""
         for key in ("total_batch", "minibatch", "epochs"):
             if getattr(self, key) < 1:
-                raise ConfigError(f"config key '{prefix}{key}': must be >= 1, got {getattr(self, key)}")
+                raise ConfigError(f"config key '{key}': must be >= 1, got {getattr(self, key)}")
         if world_size < 1:
             raise ConfigError(f"world_size must be >= 1, got {world_size}")
         if self.total_batch % self.minibatch:
-            raise ConfigError(f"config key '{prefix}minibatch': {self.minibatch} must divide total_batch {self.total_batch}")
+            raise ConfigError(f"config key 'minibatch': {self.minibatch} must divide total_batch {self.total_batch}")
         if self.total_batch % world_size:
-            raise ConfigError(f"config key '{prefix}total_batch': {self.total_batch} must be divisible by the "
+            raise ConfigError(f"config key 'total_batch': {self.total_batch} must be divisible by the "
                               f"{world_size} learners")
         if self.minibatch % world_size:
-            raise ConfigError(f"config key '{prefix}minibatch': {self.minibatch} must be divisible by the "
+            raise ConfigError(f"config key 'minibatch': {self.minibatch} must be divisible by the "
                               f"{world_size} learners")
         if self.norm_adv and self.minibatch // world_size < 2:
-            raise ConfigError(f"config key '{prefix}minibatch': advantage normalization needs >= 2 samples per "
+            raise ConfigError("config key 'minibatch': advantage normalization needs >= 2 samples per "
                               "learner minibatch")
         if not self.clip > 0:
-            raise ConfigError(f"config key '{prefix}clip': must be > 0, got {self.clip}")
+            raise ConfigError(f"config key 'clip': must be > 0, got {self.clip}")
         if not 0 < self.gamma <= 1:
-            raise ConfigError(f"config key '{prefix}gamma': must be in (0, 1], got {self.gamma}")
+            raise ConfigError(f"config key 'gamma': must be in (0, 1], got {self.gamma}")
         if not 0 <= self.gae_lambda <= 1:
-            raise ConfigError(f"config key '{prefix}gae_lambda': must be in [0, 1], got {self.gae_lambda}")
+            raise ConfigError(f"config key 'gae_lambda': must be in [0, 1], got {self.gae_lambda}")
         for key in ("ent_coef", "vf_coef"):
             if getattr(self, key) < 0:
-                raise ConfigError(f"config key '{prefix}{key}': must be >= 0, got {getattr(self, key)}")
+                raise ConfigError(f"config key '{key}': must be >= 0, got {getattr(self, key)}")
         if not self.max_grad_norm > 0:
-            raise ConfigError(f"config key '{prefix}max_grad_norm': must be > 0, got {self.max_grad_norm}")
+            raise ConfigError(f"config key 'max_grad_norm': must be > 0, got {self.max_grad_norm}")
         if not self.lr > 0:
-            raise ConfigError(f"config key '{prefix}lr': must be > 0, got {self.lr}")
+            raise ConfigError(f"config key 'lr': must be > 0, got {self.lr}")
         if self.lr_schedule not in LR_SCHEDULES:
-            raise ConfigError(f"config key '{prefix}lr_schedule': {self.lr_schedule!r} is not one of {LR_SCHEDULES}")
+            raise ConfigError(f"config key 'lr_schedule': {self.lr_schedule!r} is not one of {LR_SCHEDULES}")
         if self.target_kl is not None and not self.target_kl > 0:
-            raise ConfigError(f"config key '{prefix}target_kl': must be > 0 or None, got {self.target_kl}")
+            raise ConfigError(f"config key 'target_kl': must be > 0 or None, got {self.target_kl}")
 
 
 def learning_rate(config: PPOConfig, update: int, num_updates: int) -> float:

@@ -1,0 +1,42 @@
+"""The learner group every training stage uses: a Ray Train ``TorchTrainer`` placed by the learner tag.
+
+Why one place: pretrain and finetune place their workers, store their runs and export their final
+checkpoint the same way. A re-run with the same ``run_name`` under the same storage resumes from the
+latest checkpoint, and ``max_failures`` learner failures restart the group from it.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any, Callable
+
+from clear.atomic import atomic_output
+
+
+def fit_learner_group(train_loop: Callable[[dict], None], loop_config: dict, *, num_workers: int, use_gpu: bool,
+                      cpus_per_worker: float, learner_resource: str, run_name: str, storage_path: Path,
+                      max_failures: int) -> Any:
+    """Run ``train_loop`` on ``num_workers`` workers, each needing {CPU, learner tag: 1}; the Ray Train result."""
+    from ray.train import FailureConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchTrainer
+
+    trainer = TorchTrainer(
+        train_loop,
+        train_loop_config=loop_config,
+        scaling_config=ScalingConfig(num_workers=num_workers, use_gpu=use_gpu,
+                                     resources_per_worker={"CPU": cpus_per_worker, learner_resource: 1}),
+        run_config=RunConfig(name=run_name, storage_path=str(storage_path),
+                             failure_config=FailureConfig(max_failures=max_failures)),
+    )
+    return trainer.fit()
+
+
+def export_checkpoint_file(result: Any, filename: str, output_dir: Path, stage: str) -> Path:
+    """Copy ``filename`` out of the run's final Ray Train checkpoint into ``output_dir``, atomically."""
+    if result.checkpoint is None:
+        raise RuntimeError(f"{stage} finished without a checkpoint")
+    final = Path(output_dir) / filename
+    with result.checkpoint.as_directory() as folder, atomic_output(final) as tmp:
+        shutil.copyfile(Path(folder) / filename, tmp)
+    return final
