@@ -40,7 +40,7 @@ import torch  # noqa: E402
 from _finetune_runs import bench_finetune_config  # noqa: E402
 
 from clear.benchmarking import core_seconds, emit, ideal_rate, json_stdout, machine_info, progress, usable_cores  # noqa: E402
-from clear.platform.sim_pool import derive_seed  # noqa: E402
+from clear.platform.sim_host import derive_seed  # noqa: E402
 from clear.rl.buffer import Batch  # noqa: E402
 from pipelines.finetune import FinetuneConfig  # noqa: E402
 
@@ -75,7 +75,7 @@ def first_reset_seed(config: FinetuneConfig) -> int:
 def record_trace(config: FinetuneConfig, policy, steps_per_env: int) -> dict:
     """The policy drives the stage's envs in-process; returns per-env commands and what it saw."""
     from clear.envs import DriveEnvFactory
-    from clear.platform.sim_pool import SimulatorHost
+    from clear.platform.sim_host import SimulatorHost
 
     n = config.simulators.num_actors * config.simulators.envs_per_actor
     host = SimulatorHost(DriveEnvFactory(config.env), list(range(n)))
@@ -111,7 +111,7 @@ def record_trace(config: FinetuneConfig, policy, steps_per_env: int) -> dict:
 def _replay_worker(args: tuple) -> dict:
     env_config, env_indices, seed, commands = args
     from clear.envs import DriveEnvFactory
-    from clear.platform.sim_pool import SimulatorHost
+    from clear.platform.sim_host import SimulatorHost
 
     host = SimulatorHost(DriveEnvFactory(env_config), env_indices)
     host.reset([derive_seed(seed, g) for g in env_indices])

@@ -20,17 +20,10 @@ from gymnasium import spaces
 
 from clear.config import ConfigError, load_config
 from clear.platform.cluster import ClusterConfig
-from clear.platform.sim_pool import (
-    EnvsNotReset,
-    LostEpisode,
-    MissingExpertError,
-    SimPoolConfig,
-    SimulatorHost,
-    SimulatorPool,
-    SimulatorUnavailable,
-    StepBatch,
-    derive_seed,
-)
+from clear.platform.sim_host import EnvsNotReset, MissingExpertError, SimulatorHost, derive_seed
+from clear.platform.sim_pool import SimPoolConfig, SimulatorPool
+from clear.platform.sim_recovery import SimulatorUnavailable
+from clear.platform.step_batch import LostEpisode, StepBatch
 
 # Ray workers cannot import this test module (tests/ is not on their path): ship its envs by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -617,3 +610,62 @@ def test_host_steps_a_subset_of_its_envs():
         host.step([0], envs=[4])
     with pytest.raises(IndexError, match="local env indices"):
         host.step([0, 0], envs=[1, 1])
+
+
+# --- reset_envs and autoreset off on the Ray pool ----------------------------------------------------
+
+
+def test_reset_envs_after_a_crash_supersedes_the_unreported_loss(ray_cluster, make_pool):
+    pool = make_pool(envs_per_actor=4, groups_per_actor=2, num_actors=1, max_restarts=2, autoreset=False)
+    pool.reset(seed=0)
+    (pid,) = pool.pids()
+    pool.submit_step(0, [SLOW_ACTION] * 2)  # group 1 has nothing in flight
+    time.sleep(0.3)
+    os.kill(pid, signal.SIGKILL)
+    assert pool.collect([0]).lost.all()
+    # Env 2 gets a new episode of the caller's choosing before group 1's loss was reported.
+    obs, infos = pool.reset_envs([2], [77], with_expert=True)
+    assert seeds_of(obs) == [77] and infos[0]["expert_action"] == 0
+    pool.submit_step(1, [1, 1])  # not executed: the report of the crash comes first
+    batch = pool.collect([1])
+    assert batch.lost.tolist() == [False, True] and [e.env_index for e in batch.lost_episodes] == [3]
+    assert batch.active.tolist() == [False, True] and batch.obs[0] is None  # env 2 is still at its reset
+    assert batch.episode_ids.tolist() == [2, 1] and batch.prev_episode_ids.tolist() == [2, 0]
+    batch = pool.step([1, 1, 1, 1])
+    assert steps_of(batch.obs) == [1] * 4 and seeds_of(batch.obs)[2] == 77 and batch.active.all()
+
+
+def wait_for_restart(pool: SimulatorPool, actor_index: int, old_pid: int) -> None:
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        try:
+            if ray.get(pool.actors[actor_index].pid.remote(), timeout=5) != old_pid:
+                return
+        except ray.exceptions.ActorUnavailableError:  # a call racing the crash
+            time.sleep(0.05)
+    raise AssertionError(f"actor {actor_index} was not restarted within 20 s")
+
+
+@pytest.mark.parametrize("restarted_first", [False, True])
+def test_reset_envs_on_a_dead_actor_recovers_it_and_resets_on_the_new_one(ray_cluster, make_pool, restarted_first):
+    pool = make_pool(max_restarts=2, autoreset=False)  # 2 actors x 2 groups of 1 env
+    pool.reset(seed=0)
+    pool.step([1] * 4)
+    pool.submit_step(2, [1])  # actor 1 busy: it keeps its episode
+    old = pool.pids()
+    os.kill(old[0], signal.SIGKILL)
+    if restarted_first:  # the reset reaches the new, never-reset process instead of the dead one
+        wait_for_restart(pool, 0, old[0])
+    obs, _ = pool.reset_envs([0], [5], [{"route_id": 3}])
+    assert seeds_of(obs) == [5] and steps_of(obs) == [0] and pool.restarts == [1, 0]
+    assert pool.pids()[0] != old[0]
+    # Env 0 was reset by the caller: not lost; env 1 (same actor, idle group) is reported lost once.
+    pool.submit_step(0, [1])
+    pool.submit_step(1, [1])
+    batch = pool.collect([0, 1, 2])
+    assert batch.lost.tolist() == [False, True, False] and batch.active.tolist() == [False, True, True]
+    assert batch.obs[0] is None and steps_of(batch.obs[1:]) == [0, 2]
+    pool.submit_step(3, [1])
+    with pytest.raises(RuntimeError, match=r"reset_envs\(\) on envs of groups \[3\] with steps in flight"):
+        pool.reset_envs([3], [1])
+    assert steps_of(pool.collect([3]).obs) == [2]

@@ -7,7 +7,8 @@ Actions, by config:
   x_anc (ego frame, y left); the controller g turns it into (steer, eta) at every simulation frame.
 - ``control``: direct (steer, eta), steer > 0 left, eta in [-1, 1] merging throttle and brake.
 Reward: delta RC x soft penalties - terminal penalty (``reward.py``). Episode metrics (``metrics.py``)
-are returned in ``info["episode_metrics"]`` at the end of every episode. Episode rules by ``protocol``
+are returned in ``info["episode_metrics"]`` at the end of every episode, with Bench2Drive's
+``ability_success`` (``DriveEnv.ability_success``). Episode rules by ``protocol``
 (``protocol.py``): ``train`` ends an episode on collision / off-road (CaRL); ``leaderboard`` penalises
 each collision event and excursion and drives on, as CARLA Leaderboard 2.0 does.
 """
@@ -49,6 +50,7 @@ FOLLOW_LANE, CHANGE_LEFT, CHANGE_RIGHT, TAKE_EXIT = range(4)
 ACTION_SPACES = ("waypoint", "control")
 PROMPT_CHARSET = string.ascii_letters + string.digits + " .,:;?!-/%()'"
 PROMPT_MAX_LENGTH = 160
+SIGN_PASSED_MARGIN = 8.0  # m past the sign's zone: Bench2Drive's "+ 8 waypoints" (1 m apart) after the junction
 
 
 @dataclass
@@ -350,8 +352,25 @@ class DriveEnv(gym.Env):
         info["delta_route_completion"] = delta_rc
         if self.done:
             assert termination is not None  # done means terminated (termination set) or truncated ("timeout")
-            info["episode_metrics"] = self.metrics.summary(termination)
+            metrics = self.metrics.summary(termination)
+            # Computed here, where the route geometry is: a simulator actor returns only the metrics.
+            metrics["ability_success"] = self.ability_success(metrics)
+            info["episode_metrics"] = metrics
         return self._observation(), reward, terminated, bool(truncated), info
+
+    def ability_success(self, metrics: dict) -> bool:
+        """Bench2Drive's per-ability pass of this finished route (``metrics``: its episode metrics).
+
+        Success, except that a ``traffic_sign`` route also passes once the ego is ``SIGN_PASSED_MARGIN``
+        past the end of its first reduced speed-limit zone without a speeding infraction (Bench2Drive:
+        past the first junction + 8 waypoints without red light / stop).
+        """
+        spec = self._route()
+        if metrics["success"] or spec.ability != "traffic_sign":
+            return bool(metrics["success"])
+        zone_end = self.geometry.reduced_limit_zone_end()
+        passed = zone_end is not None and self.progress >= min(zone_end + SIGN_PASSED_MARGIN, self.geometry.length)
+        return bool(passed and metrics["infractions"]["speeding"] == 0)
 
     # -- state queries (also used by the privileged expert) ---------------------------------------
     def _route_progress(self) -> float | None:

@@ -6,9 +6,10 @@ bench2drive-style suites, per ability (Bench2Drive's multi-ability scores), thro
 in ``clear.eval.aggregate`` (routes are the unit: a route's seeds are averaged first).
 Evaluation runs under ``protocol="leaderboard"`` (CARLA Leaderboard 2.0 rules: a collision is penalised
 and the route goes on) unless told otherwise; ``clear.envs.metrics`` says what every number measures.
-Each route's ``ability_success`` is Bench2Drive's ability rule: success, except that a ``traffic_sign``
-route also passes once the ego is 8 m past the end of its first reduced speed-limit zone without a
-speeding infraction (Bench2Drive: past the first junction + 8 waypoints without red light / stop).
+Each route's ``ability_success`` is Bench2Drive's ability rule (``DriveEnv.ability_success``, in every
+episode's metrics): success, except that a ``traffic_sign`` route also passes once the ego is 8 m past
+the end of its first reduced speed-limit zone without a speeding infraction (Bench2Drive: past the first
+junction + 8 waypoints without red light / stop).
 """
 
 from __future__ import annotations
@@ -31,18 +32,17 @@ def expert_policy(env: DriveEnv, obs: dict) -> np.ndarray:
 
 
 EVAL_PROTOCOL = "leaderboard"
-SIGN_PASSED_MARGIN = 8.0  # m past the sign's zone: Bench2Drive's "+ 8 waypoints" (1 m apart) after the junction
 
 
 def ability_success(env: DriveEnv, metrics: dict) -> bool:
-    """Bench2Drive's per-ability pass of one finished route (``metrics``: its episode metrics)."""
+    """Bench2Drive's per-ability pass of one finished route (``metrics``: its episode metrics).
+
+    The rule lives in ``DriveEnv.ability_success`` (the env puts it in every episode's metrics, so a
+    simulator actor's results carry it); this is the same rule for a caller holding the env.
+    """
     if env.spec_route is None:
         raise RuntimeError("ability_success needs an env that has driven a route (call reset first)")
-    if metrics["success"] or env.spec_route.ability != "traffic_sign":
-        return bool(metrics["success"])
-    zone_end = env.geometry.reduced_limit_zone_end()
-    passed = zone_end is not None and env.progress >= min(zone_end + SIGN_PASSED_MARGIN, env.geometry.length)
-    return bool(passed and metrics["infractions"]["speeding"] == 0)
+    return env.ability_success(metrics)
 
 
 def run_route(env: DriveEnv, route_id: int, policy: Policy, seed: int) -> dict:
@@ -52,13 +52,8 @@ def run_route(env: DriveEnv, route_id: int, policy: Policy, seed: int) -> dict:
     while True:
         obs, _, terminated, truncated, info = env.step(policy(env, obs))
         if terminated or truncated:
-            metrics = dict(info["episode_metrics"])
-            metrics.update(
-                route_id=route_id,
-                ability=env.spec_route.ability if env.spec_route else None,
-                seed=seed,
-                ability_success=ability_success(env, metrics),
-            )
+            metrics = dict(info["episode_metrics"])  # ability_success included (DriveEnv.ability_success)
+            metrics.update(route_id=route_id, ability=env.spec_route.ability if env.spec_route else None, seed=seed)
             return metrics
 
 

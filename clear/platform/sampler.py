@@ -34,7 +34,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from clear.platform.sim_pool import SimulatorPool, StepBatch
+from clear.platform.local_pool import Pool
+from clear.platform.step_batch import StepBatch
+from clear.platform.stepper import Stepper
 from clear.rl.buffer import Batch, Obs, ObsSpec, RolloutBuffer
 
 # The feature type a policy's encode returns and its act/value/env_actions take (a tensor, or a dict of them).
@@ -87,9 +89,8 @@ class Rollout:
 
 @dataclass
 class _Group:
-    """One rollout group: its pool groups, env columns, buffer and the state carried across rollouts."""
+    """One rollout group (a stepper lane): its env columns, buffer and the state carried across rollouts."""
 
-    pool_groups: list[int]
     env_indices: list[int]
     buffer: RolloutBuffer | None = None
     features: Obs | None = None  # frozen features of the observations to act on next
@@ -98,6 +99,7 @@ class _Group:
     episode_return: np.ndarray | None = None
     episode_length: np.ndarray | None = None
     pending: tuple[Tensor, Tensor, Tensor] | None = None  # (actions, logprobs, values) of the step in flight
+    stop: bool = False  # this rollout takes no further step of the group
 
     @property
     def steps(self) -> int:
@@ -110,7 +112,7 @@ class RolloutSampler:
 
     def __init__(
         self,
-        pool: SimulatorPool,
+        pool: Pool,
         policy: RolloutPolicy[Any],
         num_steps: int,
         rollout_groups: int = 2,
@@ -126,13 +128,8 @@ class RolloutSampler:
             )
         self.pool, self.policy, self.num_steps = pool, policy, num_steps
         self.gamma, self.gae_lambda = gamma, gae_lambda
-        # Pool group q -> rollout group q % R: with >= 2 groups per actor every actor has envs in each
-        # rollout group (it always has a call queued); with one group per actor, actors alternate.
-        self.groups = []
-        for r in range(rollout_groups):
-            pool_groups = [q for q in range(pool.num_groups) if q % rollout_groups == r]
-            envs = [e for q in pool_groups for e in pool.group_env_range(q)]
-            self.groups.append(_Group(pool_groups, envs))
+        self.stepper = Stepper(pool, rollout_groups)
+        self.groups = [_Group(list(lane.env_indices)) for lane in self.stepper.lanes]
         self._started = False
 
     @property
@@ -155,31 +152,15 @@ class RolloutSampler:
         if not self._started:
             raise RuntimeError("call reset(seed) before collect()")
         started = time.perf_counter()
-        timers = {"encode": 0.0, "act": 0.0, "wait": 0.0}
-        episodes: list[FinishedEpisode] = []
-        lost = 0
         for group in self.groups:
             assert group.episode_start is not None  # set by reset(), which _started guarantees ran
             group.episode_start[:] = -1  # every episode in flight began before this rollout
+            group.stop = False
             if group.buffer is not None:
                 group.buffer.reset()
-        for group in self.groups:
-            self._submit(group, timers)
-        active = list(self.groups)
-        preempted = False
-        while active:
-            for group in list(active):
-                waited = time.perf_counter()
-                step = self.pool.collect(group.pool_groups)
-                timers["wait"] += time.perf_counter() - waited
-                lost += self._record(group, step, episodes, timers)
-                done = group.steps == self.num_steps
-                if not done and should_stop is not None and should_stop(min(g.steps for g in self.groups)):
-                    preempted = True
-                if done or preempted:
-                    active.remove(group)
-                else:
-                    self._submit(group, timers)
+        collection = _Collection(self, should_stop)
+        waited, lost = self.stepper.wait_seconds, self.stepper.lost_episodes
+        self.stepper.run(collection)
         batches, dropped, env_steps = [], 0, 0
         for group in self.groups:
             buffer = group.buffer
@@ -194,17 +175,103 @@ class RolloutSampler:
             batch=_concat(batches),
             env_steps=env_steps,
             dropped_steps=dropped,
-            lost_episodes=lost,
+            lost_episodes=self.stepper.lost_episodes - lost,
             steps_per_group=[g.steps for g in self.groups],
-            preempted=preempted,
-            episodes=episodes,
+            preempted=collection.preempted,
+            episodes=collection.episodes,
             seconds=time.perf_counter() - started,
-            encode_seconds=timers["encode"],
-            act_seconds=timers["act"],
-            wait_seconds=timers["wait"],
+            encode_seconds=collection.encode_seconds,
+            act_seconds=collection.act_seconds,
+            wait_seconds=self.stepper.wait_seconds - waited,
         )
 
-    # --- one group step ------------------------------------------------------------------------------
+
+class _Collection:
+    """One ``collect``: the sampler as the stepper's consumer (act at submit, record at collect)."""
+
+    def __init__(self, sampler: RolloutSampler, should_stop: Callable[[int], bool] | None):
+        self.sampler, self.should_stop = sampler, should_stop
+        self.episodes: list[FinishedEpisode] = []
+        self.preempted = False
+        self.encode_seconds = self.act_seconds = 0.0
+
+    # --- StepConsumer --------------------------------------------------------------------------------
+
+    def actions(self, lane: int) -> list[Any] | None:
+        """Sample actions for the group's current observations (None once the group is done)."""
+        sampler = self.sampler
+        group = sampler.groups[lane]
+        if group.stop or self.preempted:
+            return None
+        features = group.features
+        assert features is not None  # reset() / record() always leave the next observations encoded
+        began = time.perf_counter()
+        with torch.no_grad():
+            actions, logprobs, values = sampler.policy.act(features)
+            env_actions = sampler.policy.env_actions(features, actions)
+        self.act_seconds += time.perf_counter() - began
+        self._ensure_buffer(group, int(actions.shape[-1]))
+        group.pending = (actions, logprobs, values)
+        return env_actions
+
+    def record(self, lane: int, step: StepBatch) -> None:
+        """Store the transition, bootstrap truncations, drop lost episodes; then decide whether to go on."""
+        sampler = self.sampler
+        group = sampler.groups[lane]
+        # actions() set pending and the buffer for this step; reset() set features and the episode state.
+        buffer, pending = group.buffer, group.pending
+        assert buffer is not None and pending is not None and group.features is not None
+        episode_start, episode_return, episode_length = group.episode_start, group.episode_return, group.episode_length
+        assert episode_start is not None and episode_return is not None and episode_length is not None
+        actions, logprobs, values = pending
+        t = buffer.step
+        buffer.add(
+            group.features,
+            actions,
+            logprobs,
+            values,
+            torch.as_tensor(step.rewards, dtype=torch.float32),
+            torch.as_tensor(step.terminated),
+            torch.as_tensor(step.truncated),
+        )
+        began = time.perf_counter()
+        truncated = np.flatnonzero(step.truncated & ~step.lost)
+        if truncated.size:  # bootstrap from the episode's true final observation, not the reset one
+            final = sampler.policy.encode([step.infos[i]["final_obs"] for i in truncated])
+            with torch.no_grad():
+                mask = torch.zeros(len(step), dtype=torch.bool)
+                mask[torch.as_tensor(truncated)] = True
+                buffer.set_final_values(t, mask, sampler.policy.value(final))
+        group.features = sampler.policy.encode(step.obs)
+        self.encode_seconds += time.perf_counter() - began
+
+        episode_return += step.rewards
+        episode_length += 1
+        for i in range(len(step)):
+            if step.lost[i]:
+                buffer.drop_episode(i, max(int(episode_start[i]), 0))
+            elif step.terminated[i] or step.truncated[i]:
+                info = step.infos[i].get("final_info", {})
+                self.episodes.append(
+                    FinishedEpisode(
+                        int(step.env_indices[i]),
+                        float(episode_return[i]),
+                        int(episode_length[i]),
+                        bool(step.truncated[i]),
+                        dict(info.get("episode_metrics", {})),
+                    )
+                )
+            if step.new_episode[i]:
+                episode_start[i] = t + 1
+                episode_return[i], episode_length[i] = 0.0, 0
+        # Straggler preemption: asked after each group step; once it says so, every group stops after
+        # its step in flight.
+        group.stop = group.steps == sampler.num_steps
+        if not group.stop and self.should_stop is not None:
+            if self.should_stop(min(g.steps for g in sampler.groups)):
+                self.preempted = True
+
+    # --- helpers -------------------------------------------------------------------------------------
 
     def _ensure_buffer(self, group: _Group, act_dim: int) -> None:
         """Allocate the group's storage on its first step, once feature and action sizes are known."""
@@ -219,72 +286,7 @@ class RolloutSampler:
         else:
             spec = tuple(features.shape[1:])
             dtype = features.dtype
-        group.buffer = RolloutBuffer(self.num_steps, len(group.env_indices), spec, act_dim, obs_dtype=dtype)
-
-    def _submit(self, group: _Group, timers: dict[str, float]) -> None:
-        """Sample actions for the group's current observations and start its simulators stepping."""
-        features = group.features
-        assert features is not None  # reset() / _record() always leave the next observations encoded
-        began = time.perf_counter()
-        with torch.no_grad():
-            actions, logprobs, values = self.policy.act(features)
-            env_actions = self.policy.env_actions(features, actions)
-        timers["act"] += time.perf_counter() - began
-        self._ensure_buffer(group, int(actions.shape[-1]))
-        group.pending = (actions, logprobs, values)
-        m = self.pool.envs_per_group
-        for k, q in enumerate(group.pool_groups):
-            self.pool.submit_step(q, env_actions[k * m : (k + 1) * m])
-
-    def _record(self, group: _Group, step: StepBatch, episodes: list[FinishedEpisode], timers: dict[str, float]) -> int:
-        """Store the transition, bootstrap truncations, drop lost episodes; returns the losses seen."""
-        # _submit() set pending and the buffer for this step; reset() set features and the episode state.
-        buffer, pending, features = group.buffer, group.pending, group.features
-        assert buffer is not None and pending is not None and features is not None
-        episode_start, episode_return, episode_length = group.episode_start, group.episode_return, group.episode_length
-        assert episode_start is not None and episode_return is not None and episode_length is not None
-        actions, logprobs, values = pending
-        t = buffer.step
-        buffer.add(
-            features,
-            actions,
-            logprobs,
-            values,
-            torch.as_tensor(step.rewards, dtype=torch.float32),
-            torch.as_tensor(step.terminated),
-            torch.as_tensor(step.truncated),
-        )
-        began = time.perf_counter()
-        truncated = np.flatnonzero(step.truncated & ~step.lost)
-        if truncated.size:  # bootstrap from the episode's true final observation, not the reset one
-            final = self.policy.encode([step.infos[i]["final_obs"] for i in truncated])
-            with torch.no_grad():
-                mask = torch.zeros(len(step), dtype=torch.bool)
-                mask[torch.as_tensor(truncated)] = True
-                buffer.set_final_values(t, mask, self.policy.value(final))
-        group.features = self.policy.encode(step.obs)
-        timers["encode"] += time.perf_counter() - began
-
-        episode_return += step.rewards
-        episode_length += 1
-        for i in range(len(step)):
-            if step.lost[i]:
-                buffer.drop_episode(i, max(int(episode_start[i]), 0))
-            elif step.terminated[i] or step.truncated[i]:
-                info = step.infos[i].get("final_info", {})
-                episodes.append(
-                    FinishedEpisode(
-                        int(step.env_indices[i]),
-                        float(episode_return[i]),
-                        int(episode_length[i]),
-                        bool(step.truncated[i]),
-                        dict(info.get("episode_metrics", {})),
-                    )
-                )
-            if step.new_episode[i]:
-                episode_start[i] = t + 1
-                episode_return[i], episode_length[i] = 0.0, 0
-        return int(step.lost.sum())
+        group.buffer = RolloutBuffer(self.sampler.num_steps, len(group.env_indices), spec, act_dim, obs_dtype=dtype)
 
 
 def _concat(batches: list[Batch]) -> Batch:
