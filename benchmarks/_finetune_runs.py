@@ -1,7 +1,8 @@
 """What the benchmarks that run the finetune stage share: one config for a throwaway benchmark run.
 
-Each run gets its own output folder, Ray Train run name and MLflow store under ``root``, and saves a
-checkpoint only at its end, so checkpoint I/O stays out of the measured updates.
+Each run gets its own runs folder (so never a cached or resumed result: ``root`` is fresh) and MLflow
+store under ``root``, and saves a checkpoint only at its end, so checkpoint I/O stays out of the
+measured updates.
 """
 
 from __future__ import annotations
@@ -22,8 +23,7 @@ def bench_finetune_config(
         DEFAULT_CONFIG,
         [
             f"pretrain_checkpoint={checkpoint}",
-            f"output_dir={root / name}",
-            f"run_name={name}",
+            f"runs_root={root / name}",
             f"total_samples={samples}",
             "checkpoint_every=1000",
             f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}",

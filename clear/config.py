@@ -127,20 +127,33 @@ def error_line(error: ConfigError | StageInputError, prog: str | None = None) ->
     return f"{prog}: {kind}: {' '.join(str(error).split())}"
 
 
-def parse_stage_args(
-    schema: type[T], default_config: str | Path, description: str, argv: Sequence[str] | None = None
-) -> T:
-    """The command line every stage takes: ``[--config FILE.yaml] [key=value ...]``, validated."""
+def parse_stage_command(
+    schema: type[T],
+    default_config: str | Path,
+    description: str,
+    argv: Sequence[str] | None = None,
+    add_arguments: Callable[[Any], None] | None = None,
+) -> tuple[T, Any]:
+    """``parse_stage_args`` plus the stage's own flags (``add_arguments(parser)``): (config, argparse namespace)."""
     import argparse
 
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--config", default=str(default_config), help="YAML config file")
+    if add_arguments is not None:
+        add_arguments(parser)
     parser.add_argument("overrides", nargs="*", help="key=value config overrides")
     args = parser.parse_args(argv)
     try:
-        return load_config(schema, args.config, args.overrides)
+        return load_config(schema, args.config, args.overrides), args
     except ConfigError as error:  # a user mistake: say what is wrong, no traceback
         parser.exit(2, error_line(error, parser.prog) + "\n")
+
+
+def parse_stage_args(
+    schema: type[T], default_config: str | Path, description: str, argv: Sequence[str] | None = None
+) -> T:
+    """The command line every stage takes: ``[--config FILE.yaml] [key=value ...]``, validated."""
+    return parse_stage_command(schema, default_config, description, argv)[0]
 
 
 def stage_main(main: Callable[..., R]) -> Callable[..., R]:

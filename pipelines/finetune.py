@@ -10,13 +10,18 @@ The paper's heterogeneous pipeline ("Heterogeneous Finetuning Pipeline"):
   the sampler drops them and training goes on.
 - A learner failure restarts the group from the latest checkpoint (``FailureConfig``). That checkpoint
   holds the policy, optimizer, counters and config. RNG streams are derived from (seed, rank, update).
-- MLflow: per update, the x-axis is the sample counter.
+- MLflow: per update, the x-axis is the sample counter. Metrics reach MLflow with the checkpoint that
+  covers them (``MetricBuffer``), so a killed and resumed run neither loses nor repeats an update.
+- Identity: the config plus the pretrain checkpoint's SHA-256. The run trains in
+  ``runs/finetune/<identity>/`` (Ray Train run ``finetune-<identity>``): a changed config or another
+  VLA never resumes this run's checkpoint; a finished identity is reused once ``finetuned.pt``
+  verifies; an interrupted one resumes its checkpoint and reopens its MLflow run.
 
 Configs: ``finetune.yaml`` (local laptop), ``finetune_paper.yaml`` (64 simulators at 2 per V100, 8
 H100 learners, 16384 / 4096, 100M samples). The scaling ladder's points are named overrides:
 ``scaling_point=10M|40M|100M`` sets total samples, total batch and minibatch together.
 
-    python pipelines/finetune.py [--config pipelines/configs/finetune.yaml] [key=value ...]
+    python pipelines/finetune.py [--config pipelines/configs/finetune.yaml] [--force] [key=value ...]
 """
 
 from __future__ import annotations
@@ -28,17 +33,20 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import torch
 
-from clear.config import ConfigError, config_hash, parse_stage_args, stage_main, to_dict, validate_section
+from clear.config import ConfigError, config_hash, parse_stage_command, stage_main, to_dict, validate_section
 from clear.envs.drive_env import DriveEnvConfig
 from clear.models.acting import PolicyConfig
 from clear.models.policy_checkpoint import DRIVING_SETTINGS
 from clear.platform import ClusterConfig, SimPoolConfig, connect, shutdown
+from clear.platform.job_paths import check_stage_paths
 from clear.platform.learner_group import export_checkpoint_file, fit_learner_group
 from clear.platform.preemption import PreemptionConfig
-from clear.platform.tracking import Tracker, TrackingConfig, resolve_tracking_uri
+from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
+from clear.platform.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 from clear.rl.ppo import PPOConfig
 
 log = logging.getLogger("clear.finetune")
@@ -57,9 +65,8 @@ ENV_SETTINGS = (*DRIVING_SETTINGS, "suite")
 class FinetuneConfig:
     """One closed-loop RL finetuning run."""
 
-    pretrain_checkpoint: str = "runs/pretrain/vla.pt"  # the pretrain stage's output
-    output_dir: str = "runs/finetune"  # finetuned checkpoint + Ray Train run storage
-    run_name: str = "finetune"  # Ray Train run name: re-running with the same name resumes it
+    pretrain_checkpoint: str = "runs/pretrain/latest/vla.pt"  # the pretrain stage's output
+    runs_root: str = "runs"  # finetuned.pt + Ray Train storage go to <runs_root>/finetune/<identity>/
     total_samples: int = 8192  # env steps to train on (valid samples; dropped ones do not count)
     scaling_point: str | None = None  # 10M | 40M | 100M: sets total_samples, ppo.total_batch, ppo.minibatch
     num_learners: int = 1  # learner group size (DD-PPO)
@@ -77,6 +84,21 @@ class FinetuneConfig:
     preemption: PreemptionConfig = field(default_factory=PreemptionConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    # Not part of the identity: the VLA counts by its file's hash (an input), not its path; fault
+    # tolerance, checkpoint spacing and resource reservations change how the run goes, not what it
+    # learns (RNG streams derive from seed, rank and update, whatever was checkpointed when).
+    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = (
+        "pretrain_checkpoint",
+        "max_failures",
+        "checkpoint_every",
+        "cpus_per_learner",
+        "simulators.simulator_resource_per_actor",
+        "simulators.num_cpus_per_actor",
+        "simulators.num_gpus_per_actor",
+        "simulators.max_restarts",
+        "simulators.step_timeout_s",
+        "simulators.restart_timeout_s",
+    )
 
     @property
     def envs_per_learner(self) -> int:
@@ -127,8 +149,10 @@ class FinetuneConfig:
                 f"{envs} envs (simulators.num_actors x simulators.envs_per_actor)"
             )
         # Ray Train workers do not run in the driver's working directory: resolve paths here.
+        # runs/pretrain/latest/vla.pt -> the identity folder it points at now
         self.pretrain_checkpoint = str(Path(self.pretrain_checkpoint).resolve())
-        self.output_dir = str(Path(self.output_dir).resolve())
+        check_stage_paths(self)  # in a Ray job, relative outputs would land in Ray's temporary copy
+        self.runs_root = str(Path(self.runs_root).resolve())
         self.tracking.tracking_uri = resolve_tracking_uri(self.tracking.tracking_uri)
         self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
 
@@ -218,12 +242,19 @@ def train_loop_per_worker(loop_config: dict) -> None:
     optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.ppo.lr, eps=1e-5)
     counters = {"update": 0, "samples": 0, "env_steps": 0, "dropped_steps": 0, "lost_episodes": 0}
     checkpoint = ray.train.get_checkpoint()
+    pending_metrics: list = []
     if checkpoint is not None:  # learner restart or resumed run: continue from the sample counter
         with checkpoint.as_directory() as folder:
             state = torch.load(Path(folder) / TRAIN_STATE_FILE, map_location="cpu", weights_only=True)
+        if state.get("identity") != loop_config["identity"]:  # only a hand-copied folder gets here
+            raise RuntimeError(
+                f"the checkpoint in {folder} belongs to finetune {state.get('identity')}, not "
+                f"{loop_config['identity']}: refusing to resume another run"
+            )
         agent.load_state_dict(state["agent"])
         optimizer.load_state_dict(state["optimizer"])
         counters.update(state["counters"])
+        pending_metrics = state.get("pending_metrics", [])
     ddp_agent = ray.train.torch.prepare_model(agent, move_to_device=False) if distributed else agent
     policy = FrozenVLAPolicy(vla, tokenizer, agent, cfg.policy, env.anchors_x)
 
@@ -234,6 +265,14 @@ def train_loop_per_worker(loop_config: dict) -> None:
         tracker.set_tag("rank0_node_id", ray.get_runtime_context().get_node_id())
         tracker.set_tag("simulator_node_ids", ",".join(sorted(set(pool.placement()))))
         tracker.set_tag("learner_torch_threads", str(torch.get_num_threads()))  # what rl_throughput reports
+    # Metrics reach MLflow only with the checkpoint that covers them (a no-op on ranks other than 0):
+    # every update's metrics are added to the buffer; a checkpointing update saves the buffer inside
+    # its checkpoint ("pending_metrics") and flushes it once ray.train.report has uploaded that
+    # checkpoint. Updates after the last checkpoint die with a killed learner and are redone, so they
+    # are logged once; a resumed run replays its checkpoint's pending metrics, skipping steps MLflow
+    # already holds (see MetricBuffer).
+    metrics_buffer = MetricBuffer(tracker)
+    metrics_buffer.replay(pending_metrics)
 
     def reduce_mean(x: torch.Tensor) -> torch.Tensor:  # used only when distributed
         x = x.clone()
@@ -340,9 +379,9 @@ def train_loop_per_worker(loop_config: dict) -> None:
                 metrics.update({f"episode/{k}": v / n for k, v in episodes.items()})
             last = counters["samples"] >= cfg.total_samples
             saved = None
+            metrics_buffer.add(metrics, step=counters["samples"])
             with tempfile.TemporaryDirectory() as folder:
                 if tracker is not None:  # rank 0
-                    tracker.log_metrics(metrics, step=counters["samples"])
                     log.info(
                         "update %d samples %d sps %.1f return %.3f DS %.1f RC %.1f sim_util (incl. update) %.2f "
                         "lost episodes %d dropped steps %d",
@@ -363,6 +402,8 @@ def train_loop_per_worker(loop_config: dict) -> None:
                                 "optimizer": optimizer.state_dict(),
                                 "counters": dict(counters),
                                 "config": to_dict(cfg),
+                                "identity": loop_config["identity"],
+                                "pending_metrics": metrics_buffer.pending(),
                             },
                             Path(folder) / TRAIN_STATE_FILE,
                         )
@@ -379,27 +420,35 @@ def train_loop_per_worker(loop_config: dict) -> None:
                         )
                         saved = ray.train.Checkpoint.from_directory(folder)
                 ray.train.report({k: float(v) for k, v in metrics.items()}, checkpoint=saved)
+            if saved is not None:
+                metrics_buffer.flush()  # the checkpoint covering these updates is uploaded: now MLflow gets them
     finally:
         pool.close()
 
 
 # -- the driver -------------------------------------------------------------------------------------------
 class FinetuneRecipe:
-    """setup -> train -> save_checkpoint -> cleanup."""
+    """setup -> train -> save_checkpoint -> cleanup (``setup`` may find a verified result: ``cached``)."""
 
-    def __init__(self, config: FinetuneConfig):
+    def __init__(self, config: FinetuneConfig, options: StageOptions | None = None):
         self.config = config
-        self.output = Path(config.output_dir)
+        self.options = options or StageOptions()
         self.owns_ray = False
         self.board = None
         self.tracker = Tracker(config.tracking)
         self.vla_extra: dict = {}
+        self.identity = ""
+        self.stage: StageRun | None = None
+        self.cached: StageResult | None = None
 
-    def setup(self) -> None:
+    def identify(self) -> str:
+        """Check the VLA checkpoint (before anything starts) and compute this run's identity from it."""
+        from clear.data.shards import sha256_file
+        from clear.models.acting import resolve_policy_config
         from clear.models.checkpoint import read_checkpoint
 
         cfg = self.config
-        payload = read_checkpoint(cfg.pretrain_checkpoint)  # fail before starting anything
+        payload = read_checkpoint(cfg.pretrain_checkpoint)
         image = [payload["config"]["image_height"], payload["config"]["image_width"]]
         if image != [cfg.env.image_height, cfg.env.image_width]:
             raise ConfigError(
@@ -407,77 +456,122 @@ class FinetuneRecipe:
                 f"{image} images, the env renders {[cfg.env.image_height, cfg.env.image_width]}"
             )
         self.vla_extra = payload["extra"]
-        from clear.models.acting import resolve_policy_config
-
         # phi's waypoint spacing is the VLA's own label setting; a disagreeing policy.* fails here, before work.
         cfg.policy = resolve_policy_config(cfg.policy, payload["config"], cfg.pretrain_checkpoint)
-        self.owns_ray = connect(cfg.cluster)
-        if cfg.num_learners > 1 and cfg.preemption.enabled:
-            from clear.platform.preemption import start_rollout_board
+        self.identity = stage_identity(
+            "finetune", cfg, {"pretrain_checkpoint": sha256_file(Path(cfg.pretrain_checkpoint))}
+        )
+        return self.identity
 
-            self.board = start_rollout_board()
-        self.tracker.start(
-            cfg.run_name,
+    @property
+    def output(self) -> Path:
+        """This identity's folder (finetuned.pt, ray_train/)."""
+        assert self.stage is not None, "setup() first"
+        return self.stage.folder
+
+    @property
+    def result(self) -> StageResult | None:
+        return self.stage.result if self.stage is not None else None
+
+    def setup(self) -> None:
+        cfg = self.config
+        probe_tracking(cfg.tracking)
+        self.identify()  # fails before anything starts
+        self.stage = StageRun(cfg.runs_root, "finetune", self.identity, self.tracker, self.options)
+        self.cached = self.stage.open(
             to_dict(cfg),
             {
-                "stage": "finetune",
-                "config_hash": config_hash(cfg),
+                "config_hash": config_hash(identity_config(cfg)),
                 "action_space": cfg.policy.action_space,
                 "scaling_point": str(cfg.scaling_point),
                 "pretrain_checkpoint": cfg.pretrain_checkpoint,
                 "pretrain_dataset_hash": str(self.vla_extra.get("dataset_hash", "")),
             },
         )
+        if self.cached is not None:
+            return
+        self.owns_ray = connect(cfg.cluster)
+        if cfg.num_learners > 1 and cfg.preemption.enabled:
+            from clear.platform.preemption import start_rollout_board
+
+            self.board = start_rollout_board()
 
     def train(self):
         cfg = self.config
+        assert self.stage is not None
         return fit_learner_group(
             train_loop_per_worker,
-            {"config": cfg, "run_id": self.tracker.run_id, "board": self.board},
+            {"config": cfg, "run_id": self.tracker.run_id, "board": self.board, "identity": self.identity},
             num_workers=cfg.num_learners,
             use_gpu=cfg.use_gpu,
             cpus_per_worker=cfg.cpus_per_learner,
             learner_resource=cfg.cluster.learner_resource,
-            run_name=cfg.run_name,
+            run_name=self.stage.run_name,  # identity-derived: another config never resumes this run
             storage_path=self.output / "ray_train",
             max_failures=cfg.max_failures,
         )
 
     def save_checkpoint(self, result) -> Path:
+        assert self.stage is not None
         final = export_checkpoint_file(result, FINETUNED_FILE, self.output, "finetuning")
         self.tracker.log_artifact(final, artifact_path="checkpoints")
+        self.stage.complete({"checkpoint": final})
         return final
 
+    def logged_metrics(self) -> dict[str, float]:
+        """The latest value of each metric of the run that made the outputs (a reused one too)."""
+        assert self.stage is not None and self.stage.result is not None
+        from mlflow.exceptions import MlflowException
+
+        try:
+            return dict(self.tracker.client.get_run(self.stage.result.producer_run_id).data.metrics)
+        except MlflowException:  # made under another tracking store: its outputs still verified
+            return {}
+
     def cleanup(self, status: str) -> None:
-        if self.tracker.run_id is not None:
-            self.tracker.end(status)
-        if self.board is not None:
-            import ray
+        try:
+            if self.stage is not None:
+                self.stage.close(status)
+        finally:
+            if self.board is not None:
+                import ray
 
-            ray.kill(self.board)
-            self.board = None
-        if self.owns_ray:
-            shutdown()
+                ray.kill(self.board)
+                self.board = None
+            if self.owns_ray:
+                shutdown()
 
 
-def run_finetune(config: FinetuneConfig) -> tuple[FinetuneRecipe, Path, dict]:
-    """The whole stage; the MLflow run ends FINISHED or FAILED whatever happens. Returns the last metrics."""
-    recipe = FinetuneRecipe(config)
+def run_finetune(config: FinetuneConfig, options: StageOptions | None = None) -> tuple[FinetuneRecipe, Path, dict]:
+    """The whole stage (or its verified earlier result); the MLflow run ends FINISHED, FAILED or KILLED.
+
+    Returns (recipe, finetuned.pt, the last update's metrics: Ray Train's last report, or MLflow's
+    latest values for a reused result).
+    """
+    recipe = FinetuneRecipe(config, options)
     status = "FAILED"
     try:
         recipe.setup()
-        result = recipe.train()
-        final = recipe.save_checkpoint(result)
+        if recipe.cached is not None:
+            final = recipe.cached.outputs["checkpoint"]
+            metrics = recipe.logged_metrics()
+        else:
+            result = recipe.train()
+            final = recipe.save_checkpoint(result)
+            metrics = dict(result.metrics or {}) or recipe.logged_metrics()
         status = "FINISHED"
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
     finally:
         recipe.cleanup(status)
-    return recipe, final, dict(result.metrics or {})
+    return recipe, final, metrics
 
 
 @stage_main
 def main(argv: list[str] | None = None) -> Path:
-    config = parse_stage_args(FinetuneConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv)
-    recipe, final, metrics = run_finetune(config)
+    config, args = parse_stage_command(FinetuneConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv, add_force_flag)
+    recipe, final, metrics = run_finetune(config, StageOptions(force=args.force))
     print(
         f"finetune: checkpoint {final} after {int(metrics.get('samples', 0))} samples "
         f"(MLflow run {recipe.tracker.run_id})",

@@ -15,7 +15,11 @@ while a sample whose horizon reaches it would teach driving into the collision. 
 failure is kept. How many episodes failed and how many samples were dropped is in the manifest
 (``expert_episodes``) and the stage's summary line.
 
-    python pipelines/prep.py [--config pipelines/configs/prep.yaml] [key=value ...]
+The dataset goes to ``runs/prep/<identity>/`` (``runs/prep/latest`` points at the last one made or
+reused); a rerun of the same config reuses it once every file matches its checksum, and rebuilds it
+(removing what the old one left) otherwise or with ``--force`` / ``overwrite=true``.
+
+    python pipelines/prep.py [--config pipelines/configs/prep.yaml] [--force] [key=value ...]
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -34,13 +39,12 @@ from clear.config import (
     ConfigError,
     config_hash,
     config_section,
-    parse_stage_args,
+    parse_stage_command,
     stage_main,
     to_dict,
     validate_section,
 )
 from clear.data.shards import (
-    MANIFEST,
     TOKENIZER_FILE,
     DatasetError,
     read_manifest,
@@ -53,6 +57,9 @@ from clear.envs.controller import world_to_ego
 from clear.envs.labels import LabelConfig, clean_label_steps, episode_labels
 from clear.envs.language import commentary, random_vqa
 from clear.platform import ClusterConfig, connect, shutdown
+from clear.platform.job_paths import check_stage_paths
+from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
+from clear.platform.tracking import Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "prep.yaml"
 OPEN_LOOP_HORIZONS_S = (1.0, 2.0, 3.0)  # L2 and collision are reported at these horizons
@@ -69,18 +76,21 @@ DATA_VERSION = 2
 class PrepConfig:
     """How much expert driving to record, and where."""
 
-    output_dir: str = "runs/data"  # dataset folder (shards + manifest.json)
+    runs_root: str = "runs"  # the dataset goes to <runs_root>/prep/<identity>/ (clear/platform/stages.py)
     num_routes: int = 16  # training-suite routes to drive (the dataset's size knob)
     val_fraction: float = 0.25  # share of routes held out for validation (split by route)
     max_steps_per_route: int = 300  # policy steps per route at most
     sample_every: int = 2  # keep every n-th policy step as a sample
     routes_per_task: int = 2  # routes driven (and one shard written) per Ray task
     seed: int = 0
-    overwrite: bool = False  # replace a dataset made with a different config
+    overwrite: bool = False  # rebuild even if a verified dataset of this config exists (removes the old files)
     tokenizer_vocab_size: int = 512  # the tiny preset's BPE tokenizer, trained on the dataset's text
     env: DriveEnvConfig = field(default_factory=lambda: DriveEnvConfig(suite="train"))
     labels: LabelConfig = field(default_factory=LabelConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    # Not part of the dataset's identity: how the driving is chunked into Ray tasks does not change it.
+    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("overwrite", "routes_per_task")
 
     def validate(self) -> None:
         if self.num_routes < 2:
@@ -107,8 +117,12 @@ class PrepConfig:
                 f"alphabet plus the special tokens ({min_vocab_size()})"
             )
         validate_section("cluster", self.cluster)
+        validate_section("tracking", self.tracking)
         # Ray tasks do not run in the driver's working directory: shards must get absolute paths.
-        self.output_dir = str(Path(self.output_dir).resolve())
+        check_stage_paths(self)  # in a Ray job, relative outputs would land in Ray's temporary copy
+        self.runs_root = str(Path(self.runs_root).resolve())
+        self.tracking.tracking_uri = resolve_tracking_uri(self.tracking.tracking_uri)
+        self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
 
 
 def _num_val_routes(config: PrepConfig) -> int:
@@ -248,61 +262,41 @@ def drive_shard(config: PrepConfig, route_ids: list[int], split: str, shard_path
 
 
 class PrepRecipe:
-    """setup -> run -> cleanup, as every stage."""
+    """setup -> run -> cleanup, as every stage. The dataset's folder is its identity's stage folder."""
 
-    def __init__(self, config: PrepConfig):
+    def __init__(self, config: PrepConfig, options: StageOptions | None = None):
         self.config = config
-        self.root = Path(config.output_dir)
         self.owns_ray = False
-        # What the data depends on; where it is written and how the work is chunked do not count.
-        content = {
-            k: v
-            for k, v in to_dict(config).items()
-            if k not in ("output_dir", "overwrite", "cluster", "routes_per_task")
-        }
-        content["data_version"] = DATA_VERSION
-        self.hash = config_hash(content)
+        # The manifest's config hash: what the data depends on (where it is written, how the work is
+        # chunked and where it is tracked do not count), plus the version of what prep writes.
+        self.hash = config_hash({**identity_config(config), "data_version": DATA_VERSION})
+        options = options or StageOptions()
+        if config.overwrite:
+            options = StageOptions(force=True, parent_run_id=options.parent_run_id)
+        self.tracker = Tracker(config.tracking)
+        identity = stage_identity("prep", config, {"data_version": str(DATA_VERSION)})
+        self.stage = StageRun(config.runs_root, "prep", identity, self.tracker, options)
+        self.root = self.stage.folder
+        self.cached: StageResult | None = None
 
-    def _existing(self) -> dict | None:
-        """The manifest already in ``output_dir`` (None if none); an error if it is another config's."""
-        if self.root.exists() and not self.root.is_dir():
-            raise ConfigError(f"config key 'output_dir': {self.root} is a file, not a dataset folder")
-        if not (self.root / MANIFEST).is_file():
-            return None
-        try:
-            manifest = read_manifest(self.root)
-        except DatasetError as error:
-            if not self.config.overwrite:
-                raise ConfigError(
-                    f"config key 'output_dir': {error}; choose a new output_dir or set overwrite=true"
-                ) from None
-            return {}
-        if manifest.get("config_hash") != self.hash and not self.config.overwrite:
-            raise ConfigError(
-                f"config key 'output_dir': {self.root} holds a dataset made with another config "
-                f"({manifest.get('config_hash')}); choose a new output_dir or set overwrite=true"
-            )
-        return manifest
-
-    def cached(self) -> dict | None:
-        """The existing dataset if it was made with this config; an error if with another one."""
-        manifest = self._existing()
-        if manifest is None:
-            return None
-        if manifest.get("config_hash") == self.hash:
-            return manifest
-        (self.root / MANIFEST).unlink()  # invalidate first: a crash mid-rewrite must not look complete
-        return None
+    @property
+    def result(self) -> StageResult | None:
+        """The finished (or reused) stage: ``outputs["dataset"]`` is the dataset folder."""
+        return self.stage.result
 
     def setup(self) -> None:
-        self._existing()  # a dataset of another config in output_dir fails before Ray starts
-        self.owns_ray = connect(self.config.cluster)
+        """Lock the dataset's folder; reuse a verified dataset, else prepare to drive (Ray)."""
+        probe_tracking(self.config.tracking)
+        self.cached = self.stage.open(to_dict(self.config), tags={"config_hash": self.hash})
+        if self.cached is None:
+            self.owns_ray = connect(self.config.cluster)
 
     def run(self) -> dict:
-        cached = self.cached()
-        if cached is not None:
-            print(f"prep: dataset at {self.root} already matches this config; reusing it", file=sys.stderr)
-            return cached
+        if self.cached is not None:
+            return read_manifest(self.root, self.hash)
+        # Rebuilding removes what an earlier attempt left: its shards are not vouched for by any
+        # manifest, and shard names depend on routes_per_task, so stale ones would not be overwritten.
+        self.stage.clear()
         started = time.perf_counter()
         splits = split_routes(self.config)
         per_task = self.config.routes_per_task
@@ -330,6 +324,7 @@ class PrepRecipe:
         manifest = {
             "tokenizer": tokenizer,
             "config_hash": self.hash,
+            "identity": self.stage.identity,
             "created_unix": time.time(),
             "image_shape": [self.config.env.image_height, self.config.env.image_width, 3],
             "labels": to_dict(self.config.labels),
@@ -344,7 +339,21 @@ class PrepRecipe:
             "prep_seconds": time.perf_counter() - started,
             "config": to_dict(self.config),
         }
-        write_manifest(self.root, manifest)
+        path = write_manifest(self.root, manifest)
+        self.tracker.log_metrics(
+            {
+                "samples": manifest["samples"],
+                "train_samples": manifest["splits"]["train"]["samples"],
+                "val_samples": manifest["splits"]["val"]["samples"],
+                "expert_failed_episodes": expert["failed_episodes"],
+                "samples_dropped": expert["samples_dropped"],
+                "prep_seconds": manifest["prep_seconds"],
+            },
+            step=0,
+        )
+        self.tracker.log_artifact(path)
+        files = [path, self.root / TOKENIZER_FILE, *(self.root / e["file"] for e in shards)]
+        self.stage.complete({"dataset": self.root}, files)
         return manifest
 
     def train_tokenizer(self, shards: list[dict]) -> dict:
@@ -362,9 +371,29 @@ class PrepRecipe:
         path = write_text_atomic(self.root / TOKENIZER_FILE, tokenizer_to_json(tokenizer))
         return {"file": TOKENIZER_FILE, "sha256": sha256_file(path), "vocab_size": len(tokenizer)}
 
-    def cleanup(self) -> None:
-        if self.owns_ray:
-            shutdown()
+    def cleanup(self, status: str = "FAILED") -> None:
+        """``status``: how the MLflow run ends if the stage did not complete (FAILED, KILLED)."""
+        try:
+            self.stage.close(status)
+        finally:
+            if self.owns_ray:
+                shutdown()
+
+
+def run_prep(config: PrepConfig, options: StageOptions | None = None) -> tuple[PrepRecipe, dict]:
+    """The whole stage: (recipe, manifest); the MLflow run ends FINISHED, FAILED or KILLED whatever happens."""
+    recipe = PrepRecipe(config, options)
+    status = "FAILED"
+    try:
+        recipe.setup()
+        manifest = recipe.run()
+        status = "FINISHED"
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
+    finally:
+        recipe.cleanup(status)
+    return recipe, manifest
 
 
 def expert_summary(shards: list[dict]) -> dict:
@@ -401,12 +430,8 @@ def _gather_with_progress(refs: list) -> list[dict]:
 
 @stage_main
 def main(argv: list[str] | None = None) -> dict:
-    recipe = PrepRecipe(parse_stage_args(PrepConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv))
-    recipe.setup()
-    try:
-        manifest = recipe.run()
-    finally:
-        recipe.cleanup()
+    config, args = parse_stage_command(PrepConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv, add_force_flag)
+    recipe, manifest = run_prep(config, StageOptions(force=args.force))
     expert = manifest["expert_episodes"]
     print(
         f"prep: {manifest['samples']} samples ({manifest['splits']['train']['samples']} train, "

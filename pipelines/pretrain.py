@@ -7,7 +7,12 @@ warm-up. Every epoch: validation open-loop metrics (L2 at 1/2/3 s, collision rat
 vehicles), a checkpoint through Ray Train (so a restarted run resumes from it) and the metrics in
 MLflow. The final VLA checkpoint rebuilds its model from the config stored inside it.
 
-    python pipelines/pretrain.py [--config pipelines/configs/pretrain.yaml] [key=value ...]
+The run's identity is its config plus the dataset's content hash: it trains in
+``runs/pretrain/<identity>/`` (Ray Train run ``pretrain-<identity>``), so a changed config or a
+rebuilt dataset starts afresh, a rerun of a finished identity reuses its verified ``vla.pt``, and an
+interrupted one resumes its checkpoint and its MLflow run (``clear/platform/stages.py``).
+
+    python pipelines/pretrain.py [--config pipelines/configs/pretrain.yaml] [--force] [key=value ...]
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -27,7 +32,7 @@ from clear.config import (
     StageInputError,
     config_hash,
     config_section,
-    parse_stage_args,
+    parse_stage_command,
     stage_main,
     to_dict,
     validate_section,
@@ -36,8 +41,18 @@ from clear.data.shards import DatasetError, Sample, load_split, load_tokenizer_j
 from clear.envs.open_loop import open_loop_metrics
 from clear.models.vla import VLAConfig
 from clear.platform import ClusterConfig, connect, shutdown
+from clear.platform.job_paths import check_stage_paths
 from clear.platform.learner_group import export_checkpoint_file, fit_learner_group
-from clear.platform.tracking import Tracker, TrackingConfig, resolve_tracking_uri
+from clear.platform.stages import (
+    StageOptions,
+    StageResult,
+    StageRun,
+    add_force_flag,
+    hash_payload,
+    identity_config,
+    stage_identity,
+)
+from clear.platform.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "pretrain.yaml"
 CHECKPOINT_FILE = "vla.pt"
@@ -59,9 +74,8 @@ class OptimConfig:
 class PretrainConfig:
     """One IL pretraining run."""
 
-    data_dir: str = "runs/data"  # the prep stage's output
-    output_dir: str = "runs/pretrain"  # final checkpoint + Ray Train run storage
-    run_name: str = "pretrain"  # Ray Train run name: re-running with the same name resumes it
+    data_dir: str = "runs/prep/latest"  # the prep stage's dataset folder
+    runs_root: str = "runs"  # vla.pt + Ray Train storage go to <runs_root>/pretrain/<identity>/
     epochs: int = 8
     batch_size: int = 16  # per learner worker
     num_workers: int = 1  # learner group size (DDP)
@@ -74,6 +88,9 @@ class PretrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    # Not part of the identity: the dataset counts by its content (an input hash), not its path; how
+    # many learner failures to survive and the CPUs a worker reserves do not change what is learned.
+    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("data_dir", "max_failures", "cpus_per_worker")
 
     def validate(self) -> None:
         for key in ("epochs", "batch_size", "num_workers"):
@@ -99,8 +116,9 @@ class PretrainConfig:
         validate_section("tracking", self.tracking)
         # Ray Train workers do not run in the driver's working directory: relative paths are
         # resolved here, against the directory the job was started from.
-        self.data_dir = str(Path(self.data_dir).resolve())
-        self.output_dir = str(Path(self.output_dir).resolve())
+        self.data_dir = str(Path(self.data_dir).resolve())  # runs/prep/latest -> the identity it points at
+        check_stage_paths(self)  # in a Ray job, relative outputs would land in Ray's temporary copy
+        self.runs_root = str(Path(self.runs_root).resolve())
         self.tracking.tracking_uri = resolve_tracking_uri(self.tracking.tracking_uri)
         self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
 
@@ -161,14 +179,14 @@ def open_dataset(data_dir: str | Path, num_workers: int, expected_config_hash: s
         counts = {split: int(manifest["splits"][split]["samples"]) for split in ("train", "val")}
     except DatasetError as error:
         raise StageInputError(
-            f"pretrain input: {error}. Re-run prep into an empty output_dir (or delete {root} "
-            f"first) and point data_dir at it"
+            f"pretrain input: {error}. Re-run prep (it rebuilds a dataset whose files fail their "
+            f"checksums) and point data_dir at its folder (default runs/prep/latest)"
         ) from None
     except (KeyError, TypeError, ValueError) as error:  # a manifest that parses but lacks what prep writes
         raise StageInputError(
             f"pretrain input: dataset manifest {root / 'manifest.json'} is incomplete "
-            f"({type(error).__name__}: {error}). Re-run prep into an empty output_dir and "
-            f"point data_dir at it"
+            f"({type(error).__name__}: {error}). Re-run prep with --force and point data_dir at "
+            f"its folder (default runs/prep/latest)"
         ) from None
     for split, count in counts.items():
         if count < num_workers:
@@ -178,6 +196,18 @@ def open_dataset(data_dir: str | Path, num_workers: int, expected_config_hash: s
                 f"(num_routes, val_fraction) or lower num_workers"
             )
     return manifest
+
+
+def dataset_content_hash(manifest: dict[str, Any]) -> str:
+    """What the dataset holds, as one hash: its config hash and every shard's and the tokenizer's checksum.
+
+    Why not the manifest file's hash: it also records when and on which node prep ran, so a rebuild
+    of the very same data would look like new data.
+    """
+    shards = sorted((e["file"], e["split"], e["rows"], e["sha256"]) for e in manifest["shards"])
+    return hash_payload(
+        {"config_hash": manifest["config_hash"], "shards": shards, "tokenizer": manifest["tokenizer"]["sha256"]}
+    )
 
 
 def rank_order(num_samples: int, rank: int, world: int, seed: int, epoch: int) -> list[int]:
@@ -232,16 +262,22 @@ def train_loop_per_worker(loop_config: dict) -> None:
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, cosine_with_warmup(cfg.optim, cfg.epochs * steps_per_epoch)
     )
-    start_epoch, global_step = 0, 0
+    start_epoch, global_step, pending_metrics = 0, 0, []
     checkpoint = ray.train.get_checkpoint()
     if checkpoint is not None:  # resume: weights, optimizer, schedule and counters
         with checkpoint.as_directory() as folder:
             state = torch.load(Path(folder) / TRAIN_STATE_FILE, map_location="cpu", weights_only=True)
+        if state.get("identity") != loop_config["identity"]:  # only a hand-copied folder gets here
+            raise RuntimeError(
+                f"the checkpoint in {folder} belongs to pretrain {state.get('identity')}, not "
+                f"{loop_config['identity']}: refusing to resume another run"
+            )
         model.load_state_dict(state["model"], strict=False)
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         start_epoch, global_step = state["epoch"] + 1, state["global_step"]
         torch.set_rng_state(state["rng"])
+        pending_metrics = state.get("pending_metrics", [])
     ddp_model = ray.train.torch.prepare_model(model)
     device = next(model.parameters()).device
     tracker = Tracker(cfg.tracking, loop_config["run_id"]) if rank == 0 else None
@@ -250,6 +286,12 @@ def train_loop_per_worker(loop_config: dict) -> None:
             "rank0_node_id",
             context.get_node_id() if hasattr(context, "get_node_id") else ray.get_runtime_context().get_node_id(),
         )
+    # Metrics reach MLflow only with the checkpoint that covers them (a no-op on ranks other than 0):
+    # each epoch's metrics are added to the buffer, saved inside that epoch's checkpoint as
+    # "pending_metrics", and flushed once ray.train.report has uploaded it. A resumed run first replays
+    # its checkpoint's pending metrics; steps MLflow already holds are skipped (see MetricBuffer).
+    metrics_buffer = MetricBuffer(tracker)
+    metrics_buffer.replay(pending_metrics)
 
     def validate() -> dict[str, float]:
         model.eval()
@@ -277,10 +319,8 @@ def train_loop_per_worker(loop_config: dict) -> None:
         model.train()
         return {f"val_{n}": float(totals[i] / totals[-1].clamp_min(1.0)) for i, n in enumerate(names)}
 
-    if start_epoch == 0 and tracker is not None:
-        tracker.log_metrics(validate(), step=0)  # the untrained model, for comparison
-    elif start_epoch == 0:
-        validate()  # every rank joins the all-reduce
+    if start_epoch == 0:  # every rank joins validate's all-reduce; step 0 is the untrained model
+        metrics_buffer.add(validate(), step=0)
     for epoch in range(start_epoch, cfg.epochs):
         order = rank_order(len(train), rank, world, cfg.seed, epoch)
         running: dict[str, float] = {}
@@ -298,6 +338,7 @@ def train_loop_per_worker(loop_config: dict) -> None:
                 running[name] = running.get(name, 0.0) + float(value.detach()) / steps_per_epoch
         metrics = {f"train_{n}": v for n, v in running.items()} | validate()
         metrics.update(epoch=epoch + 1, lr=float(scheduler.get_last_lr()[0]), global_step=global_step)
+        metrics_buffer.add(metrics, step=epoch + 1)
         with tempfile.TemporaryDirectory() as folder:
             saved = None
             if tracker is not None:  # rank 0
@@ -320,27 +361,33 @@ def train_loop_per_worker(loop_config: dict) -> None:
                         "epoch": epoch,
                         "global_step": global_step,
                         "rng": torch.get_rng_state(),
+                        "identity": loop_config["identity"],
+                        "pending_metrics": metrics_buffer.pending(),
                     },
                     Path(folder) / TRAIN_STATE_FILE,
                 )
                 saved = ray.train.Checkpoint.from_directory(folder)
-                tracker.log_metrics(metrics, step=epoch + 1)
             ray.train.report(metrics, checkpoint=saved)  # every rank reports (Ray Train V2)
+        metrics_buffer.flush()  # the checkpoint covering these steps is uploaded: now MLflow gets them
 
 
 # -- the driver -------------------------------------------------------------------------------------------
 class PretrainRecipe:
-    """setup -> train -> save_checkpoint -> cleanup."""
+    """setup -> train -> save_checkpoint -> cleanup (``setup`` may find a verified result: ``cached``)."""
 
-    def __init__(self, config: PretrainConfig):
+    def __init__(self, config: PretrainConfig, options: StageOptions | None = None):
         self.config = config
-        self.output = Path(config.output_dir).resolve()
+        self.options = options or StageOptions()
         self.owns_ray = False
         self.manifest: dict = {}
         self.tracker = Tracker(config.tracking)
+        self.identity = ""
+        self.stage: StageRun | None = None
+        self.cached: StageResult | None = None
 
-    def setup(self) -> None:
-        self.manifest = open_dataset(self.config.data_dir, self.config.num_workers)  # fail before starting anything
+    def identify(self) -> str:
+        """Check the dataset (before anything starts) and compute this run's identity from it."""
+        self.manifest = open_dataset(self.config.data_dir, self.config.num_workers)
         if self.manifest["image_shape"][:2] != [self.config.model.image_height, self.config.model.image_width]:
             raise ConfigError(
                 f"config key 'model.image_height/width': the dataset's images are "
@@ -349,51 +396,85 @@ class PretrainRecipe:
             )
         with config_section("model"):  # the heads predict the waypoints the dataset labels, spaced alike
             self.config.model.check_labels(self.manifest["labels"], self.config.data_dir)
-        self.owns_ray = connect(self.config.cluster)
-        self.tracker.start(
-            self.config.run_name,
+        self.identity = stage_identity("pretrain", self.config, {"dataset": dataset_content_hash(self.manifest)})
+        return self.identity
+
+    @property
+    def output(self) -> Path:
+        """This identity's folder (vla.pt, ray_train/)."""
+        assert self.stage is not None, "setup() first"
+        return self.stage.folder
+
+    @property
+    def result(self) -> StageResult | None:
+        return self.stage.result if self.stage is not None else None
+
+    def setup(self) -> None:
+        probe_tracking(self.config.tracking)
+        self.identify()  # fails before anything starts
+        self.stage = StageRun(self.config.runs_root, "pretrain", self.identity, self.tracker, self.options)
+        self.cached = self.stage.open(
             to_dict(self.config),
             {
-                "stage": "pretrain",
                 "dataset_manifest_hash": self.manifest["config_hash"],
-                "config_hash": config_hash(self.config),
+                "dataset_content_hash": dataset_content_hash(self.manifest),
+                "data_dir": self.config.data_dir,
+                "config_hash": config_hash(identity_config(self.config)),
             },
         )
+        if self.cached is None:
+            self.owns_ray = connect(self.config.cluster)
 
     def train(self):
         cfg = self.config
+        assert self.stage is not None
         return fit_learner_group(
             train_loop_per_worker,
-            {"config": cfg, "run_id": self.tracker.run_id, "dataset_hash": self.manifest["config_hash"]},
+            {
+                "config": cfg,
+                "run_id": self.tracker.run_id,
+                "dataset_hash": self.manifest["config_hash"],
+                "identity": self.identity,
+            },
             num_workers=cfg.num_workers,
             use_gpu=cfg.use_gpu,
             cpus_per_worker=cfg.cpus_per_worker,
             learner_resource=cfg.cluster.learner_resource,
-            run_name=cfg.run_name,
+            run_name=self.stage.run_name,  # identity-derived: another config never resumes this run
             storage_path=self.output / "ray_train",
             max_failures=cfg.max_failures,
         )
 
     def save_checkpoint(self, result) -> Path:
+        assert self.stage is not None
         final = export_checkpoint_file(result, CHECKPOINT_FILE, self.output, "pretraining")
         self.tracker.log_artifact(final, artifact_path="checkpoints")
+        self.stage.complete({"checkpoint": final})
         return final
 
     def cleanup(self, status: str) -> None:
-        if self.tracker.run_id is not None:
-            self.tracker.end(status)
-        if self.owns_ray:
-            shutdown()
+        try:
+            if self.stage is not None:
+                self.stage.close(status)
+        finally:
+            if self.owns_ray:
+                shutdown()
 
 
-def run_pretrain(config: PretrainConfig) -> tuple[PretrainRecipe, Path]:
-    """The whole stage; the MLflow run ends FINISHED or FAILED whatever happens."""
-    recipe = PretrainRecipe(config)
+def run_pretrain(config: PretrainConfig, options: StageOptions | None = None) -> tuple[PretrainRecipe, Path]:
+    """The whole stage (or its verified earlier result); the MLflow run ends FINISHED, FAILED or KILLED."""
+    recipe = PretrainRecipe(config, options)
     status = "FAILED"
     try:
         recipe.setup()
-        final = recipe.save_checkpoint(recipe.train())
+        if recipe.cached is not None:
+            final = recipe.cached.outputs["checkpoint"]
+        else:
+            final = recipe.save_checkpoint(recipe.train())
         status = "FINISHED"
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
     finally:
         recipe.cleanup(status)
     return recipe, final
@@ -401,8 +482,8 @@ def run_pretrain(config: PretrainConfig) -> tuple[PretrainRecipe, Path]:
 
 @stage_main
 def main(argv: list[str] | None = None) -> Path:
-    config = parse_stage_args(PretrainConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv)
-    recipe, final = run_pretrain(config)
+    config, args = parse_stage_command(PretrainConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv, add_force_flag)
+    recipe, final = run_pretrain(config, StageOptions(force=args.force))
     print(f"pretrain: checkpoint {final} (MLflow run {recipe.tracker.run_id})", file=sys.stderr)
     return final
 

@@ -175,7 +175,7 @@ def test_finetune_refuses_a_policy_speed_dt_the_vla_was_not_trained_with(tmp_pat
     config = load_config(
         finetune.FinetuneConfig,
         finetune.DEFAULT_CONFIG,
-        [f"pretrain_checkpoint={checkpoint}", f"output_dir={tmp_path / 'out'}", "policy.speed_dt=0.5"],
+        [f"pretrain_checkpoint={checkpoint}", f"runs_root={tmp_path / 'runs'}", "policy.speed_dt=0.5"],
     )
     with pytest.raises(ConfigError, match="config key 'policy.speed_dt'.*vla.pt"):
         finetune.FinetuneRecipe(config).setup()

@@ -122,11 +122,13 @@ def test_an_unknown_key_is_reported_with_its_full_dotted_key(stage, path):
 
 
 def test_full_refuses_a_stage_copy_of_a_shared_or_wired_key():
-    # full.py replaces each stage's cluster / tracking / input path: a value set there would be ignored.
+    # full.py replaces each stage's cluster / tracking / runs folder / input path: a value set there
+    # would be ignored.
     for override, key in [
         ("prep.cluster.num_cpus=4", "prep.cluster.num_cpus"),
         ("finetune.tracking.experiment=other", "finetune.tracking.experiment"),
         ("pretrain.data_dir=elsewhere", "pretrain.data_dir"),
+        ("pretrain.runs_root=elsewhere", "pretrain.runs_root"),
         ("finetune.pretrain_checkpoint=other.pt", "finetune.pretrain_checkpoint"),
     ]:
         with pytest.raises(ConfigError) as caught:
@@ -267,7 +269,7 @@ def test_finetune_missing_checkpoint_and_pretrain_missing_dataset_are_one_line(t
     missing = tmp_path / "nowhere" / "vla.pt"
     _assert_one_line(
         _run(
-            [str(ROOT / "pipelines/finetune.py"), f"pretrain_checkpoint={missing}", f"output_dir={tmp_path / 'ft'}"],
+            [str(ROOT / "pipelines/finetune.py"), f"pretrain_checkpoint={missing}", f"runs_root={tmp_path / 'ft'}"],
             tmp_path,
         ),
         "input error",
@@ -275,9 +277,10 @@ def test_finetune_missing_checkpoint_and_pretrain_missing_dataset_are_one_line(t
         "pretrain stage",
     )
     _assert_one_line(
-        _run([str(ROOT / "pipelines/pretrain.py"), f"data_dir={tmp_path}", f"output_dir={tmp_path / 'pt'}"], tmp_path),
+        _run([str(ROOT / "pipelines/pretrain.py"), f"data_dir={tmp_path}", f"runs_root={tmp_path / 'pt'}"], tmp_path),
         "input error",
         "manifest",
         "prep",
     )
     assert not (tmp_path / "mlflow.db").exists()  # refused before any run was recorded
+    assert not (tmp_path / "ft").exists() and not (tmp_path / "pt").exists()  # and before any run folder

@@ -1,5 +1,6 @@
 """Stage finetune: config validation, a smoke run on the 3-node cluster (placement by tag, MLflow, the
-checkpoint reloads and drives), resume from the sample counter, and a simulator killed mid-run."""
+checkpoint reloads and drives), a rerun of the same identity reused, a simulator killed mid-run, and a
+learner killed mid-run resuming its checkpoint with every update logged exactly once."""
 
 import threading
 import time
@@ -83,7 +84,7 @@ def vla_checkpoint(tmp_path_factory):
 def _overrides(root, vla_checkpoint, **extra):
     settings = {
         "pretrain_checkpoint": vla_checkpoint,
-        "output_dir": root / "out",
+        "runs_root": root / "runs",
         "tracking.tracking_uri": f"sqlite:///{root / 'mlflow.db'}",
         "tracking.artifact_root": root / "art",
         "ppo.total_batch": 64,
@@ -168,18 +169,18 @@ def test_smoke_finetune_places_by_tag_logs_and_saves_a_policy(smoke_run, ray_clu
     assert env.action_space.contains(policy.env_actions(features, action)[0])
 
 
-def test_resume_continues_the_sample_counter_and_optimizer(smoke_run, vla_checkpoint):
-    recipe, _, _, root = smoke_run
-    resumed, final, metrics = run_finetune(_config(_overrides(root, vla_checkpoint, total_samples=256)))
-    assert metrics["samples"] == 256 and metrics["update"] == 4
-    assert [step for step, _ in _history(resumed, "samples")] == [192, 256]  # updates 3 and 4 only
-    state_dir = Path(root / "out" / "ray_train" / "finetune")
-    latest = max((p for p in state_dir.glob("checkpoint_*") if p.is_dir()), key=lambda p: p.stat().st_mtime)
-    state = torch.load(latest / TRAIN_STATE_FILE, weights_only=True)
-    assert state["counters"]["samples"] == 256
-    adam_steps = state["optimizer"]["state"][0]["step"]
-    assert int(adam_steps) == 4 * 2 * 4  # 4 updates x 2 epochs x 64/16 minibatches: none restarted from 0
-    assert (root / "out" / FINETUNED_FILE).is_file()
+def test_rerun_of_the_same_identity_reuses_and_a_changed_one_is_new(smoke_run, vla_checkpoint, monkeypatch):
+    recipe, final, metrics, root = smoke_run
+    assert final == root / "runs" / "finetune" / recipe.identity / FINETUNED_FILE
+    import pipelines.finetune as finetune
+
+    monkeypatch.setattr(finetune, "connect", lambda *a, **k: pytest.fail("Ray started for a cached result"))
+    again, final_again, metrics_again = run_finetune(_config(_overrides(root, vla_checkpoint)))
+    assert final_again == final and again.cached is not None and metrics_again["samples"] == 128
+    # A key that changes what is learned is another identity; one that changes how it runs is not.
+    changed = finetune.FinetuneRecipe(_config(_overrides(root, vla_checkpoint, total_samples=256))).identify()
+    same = finetune.FinetuneRecipe(_config(_overrides(root, vla_checkpoint, checkpoint_every=3))).identify()
+    assert changed != recipe.identity and same == recipe.identity
 
 
 def _kill_first_simulator_after(delay_s: float, killed: list) -> None:
@@ -206,7 +207,7 @@ def test_killed_simulator_mid_run_is_survived_with_exact_sample_accounting(
     killed: list = []
     killer = threading.Thread(target=_kill_first_simulator_after, args=(3.0, killed), daemon=True)
     killer.start()
-    recipe, _, metrics = run_finetune(_config(_overrides(root, vla_checkpoint, total_samples=960, run_name="fault")))
+    recipe, _, metrics = run_finetune(_config(_overrides(root, vla_checkpoint, total_samples=960)))
     killer.join(timeout=5)
     assert killed, "the simulator actor was never seen alive"
     assert metrics["lost_episodes"] >= 1 and metrics["dropped_steps"] >= 1
@@ -218,16 +219,21 @@ def test_killed_simulator_mid_run_is_survived_with_exact_sample_accounting(
     assert ray.is_initialized()
 
 
-def _kill_learner_after_first_checkpoint(storage: Path, killed: list) -> None:
+def _train_workers() -> list:
+    from ray.util.state import list_actors
+
+    return list_actors(filters=[("class_name", "=", "RayTrainWorker"), ("state", "=", "ALIVE")])
+
+
+def _kill_learner_after_first_checkpoint(storage: Path, killed: list, earlier: set) -> None:
     import os
     import signal
-
-    from ray.util.state import list_actors
 
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline:
         if any(p.is_dir() for p in storage.glob("*/checkpoint_*")):
-            alive = list_actors(filters=[("class_name", "=", "RayTrainWorker"), ("state", "=", "ALIVE")])
+            # Not a worker of an earlier test's run that the state API still lists as alive.
+            alive = [actor for actor in _train_workers() if actor.actor_id not in earlier]
             if alive:
                 os.kill(alive[0].pid, signal.SIGKILL)
                 killed.append(alive[0].pid)
@@ -235,20 +241,30 @@ def _kill_learner_after_first_checkpoint(storage: Path, killed: list) -> None:
         time.sleep(0.2)
 
 
+def finetune_identity(config) -> str:
+    from pipelines.finetune import FinetuneRecipe
+
+    return FinetuneRecipe(config).identify()
+
+
 def test_killed_learner_restarts_from_the_latest_checkpoint(ray_cluster, vla_checkpoint, tmp_path_factory):
     root = tmp_path_factory.mktemp("finetune_learner_fault")
     killed: list = []
-    killer = threading.Thread(
-        target=_kill_learner_after_first_checkpoint, args=(root / "out" / "ray_train", killed), daemon=True
-    )
+    config = _config(_overrides(root, vla_checkpoint, total_samples=384, max_failures=1))
+    identity = finetune_identity(config)
+    storage = root / "runs" / "finetune" / identity / "ray_train"
+    earlier = {actor.actor_id for actor in _train_workers()}
+    killer = threading.Thread(target=_kill_learner_after_first_checkpoint, args=(storage, killed, earlier), daemon=True)
     killer.start()
-    recipe, final, metrics = run_finetune(
-        _config(_overrides(root, vla_checkpoint, total_samples=384, run_name="learner_fault", max_failures=1))
-    )
+    recipe, final, metrics = run_finetune(config)
     killer.join(timeout=5)
     assert killed, "no learner was killed"
+    assert recipe.identity == identity
     assert metrics["samples"] == 384 and metrics["update"] == 6  # the counter continued, nothing counted twice
-    steps = [step for step, _ in _history(recipe, "samples")]
-    assert sorted(set(steps)) == [64 * k for k in range(1, 7)]  # an update redone after the restart logs again
+    for key in ("samples", "ppo/approx_kl", "sps"):  # metrics reach MLflow with their checkpoint: each step once
+        assert [step for step, _ in _history(recipe, key)] == [64 * k for k in range(1, 7)], key
     assert MlflowClient(tracking_uri=recipe.tracker.uri).get_run(recipe.tracker.run_id).info.status == "FINISHED"
     assert load_policy_checkpoint(final)[1]["extra"]["samples"] == 384
+    # The optimizer was restored, not restarted: 6 updates x 2 epochs x 64/16 minibatches of Adam steps.
+    latest = max((p for p in storage.glob("*/checkpoint_*") if p.is_dir()), key=lambda p: p.stat().st_mtime)
+    assert int(torch.load(latest / TRAIN_STATE_FILE, weights_only=True)["optimizer"]["state"][0]["step"]) == 48

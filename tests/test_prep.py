@@ -1,4 +1,6 @@
-"""Stage prep: expert data on simulator-tagged nodes, sharded with a manifest, split by route."""
+"""Stage prep: expert data on simulator-tagged nodes, sharded with a manifest, split by route.
+
+Caching, rebuilds and locks of the stage folder: tests/test_stage_identity.py."""
 
 import json
 
@@ -10,31 +12,35 @@ from clear.config import ConfigError, load_config
 from clear.data.shards import DatasetError, load_split, read_manifest, verify_shards
 from clear.envs import DriveEnv
 from pipelines import prep
-from pipelines.prep import DEFAULT_CONFIG, PrepConfig, PrepRecipe, drive_route, expert_summary
+from pipelines.prep import DEFAULT_CONFIG, PrepConfig, PrepRecipe, drive_route, expert_summary, run_prep
 
 
-def _prep(tmp_path, *overrides):
-    config = load_config(
+def _where(tmp_path):
+    return [
+        f"runs_root={tmp_path / 'runs'}",
+        f"tracking.tracking_uri=sqlite:///{tmp_path / 'mlflow.db'}",
+        f"tracking.artifact_root={tmp_path / 'art'}",
+    ]
+
+
+def _config(tmp_path, *overrides):
+    return load_config(
         PrepConfig,
         DEFAULT_CONFIG,
-        [f"output_dir={tmp_path / 'data'}", "num_routes=4", "max_steps_per_route=40", "routes_per_task=1", *overrides],
+        [*_where(tmp_path), "num_routes=4", "max_steps_per_route=40", "routes_per_task=1", *overrides],
     )
-    recipe = PrepRecipe(config)
-    recipe.setup()
-    try:
-        return recipe, recipe.run()
-    finally:
-        recipe.cleanup()
 
 
 @pytest.fixture(scope="module")
 def dataset(ray_cluster, tmp_path_factory):
-    recipe, manifest = _prep(tmp_path_factory.mktemp("prep"))
-    return recipe.root, manifest, ray_cluster
+    folder = tmp_path_factory.mktemp("prep")
+    recipe, manifest = run_prep(_config(folder))
+    return recipe.root, manifest, ray_cluster, folder
 
 
 def test_prep_writes_a_manifest_that_matches_its_shards(dataset):
-    root, manifest, cluster = dataset
+    root, manifest, cluster, where = dataset
+    assert root == where / "runs" / "prep" / recipe_identity(where) and (root.parent / "latest").resolve() == root
     verify_shards(root, manifest)
     assert manifest["samples"] == sum(pq.ParquetFile(root / e["file"]).metadata.num_rows for e in manifest["shards"])
     train, val = manifest["splits"]["train"], manifest["splits"]["val"]
@@ -44,7 +50,7 @@ def test_prep_writes_a_manifest_that_matches_its_shards(dataset):
 
 
 def test_samples_carry_images_labels_and_language(dataset):
-    root, manifest, _ = dataset
+    root, manifest, _, _ = dataset
     samples = load_split(root, "train", expected_config_hash=manifest["config_hash"])
     assert len(samples) == manifest["splits"]["train"]["samples"]
     s = samples[3]
@@ -58,7 +64,7 @@ def test_samples_carry_images_labels_and_language(dataset):
 
 
 def test_manifest_reports_the_expert_episodes(dataset):
-    root, manifest, _ = dataset
+    root, manifest, _, _ = dataset
     expert = manifest["expert_episodes"]
     assert expert["episodes"] == 4  # one record per driven route, whatever became of its samples
     per_route = [r for e in manifest["shards"] for r in e["episodes"]]
@@ -123,21 +129,24 @@ def test_expert_episode_without_failure_keeps_every_sample():
     assert [row["step"] for row in rows] == list(range(0, record["steps"], 3))
 
 
-def test_rerun_with_the_same_config_reuses_and_another_config_is_refused(dataset, tmp_path):
-    root, manifest, _ = dataset
-    config = load_config(
-        PrepConfig,
-        DEFAULT_CONFIG,
-        [f"output_dir={root}", "num_routes=4", "max_steps_per_route=40", "routes_per_task=2"],
-    )  # chunking does not change the data
-    assert PrepRecipe(config).cached()["created_unix"] == manifest["created_unix"]
-    other = load_config(PrepConfig, DEFAULT_CONFIG, [f"output_dir={root}", "num_routes=5"])
-    with pytest.raises(ConfigError, match="output_dir.*another config"):
-        PrepRecipe(other).run()
+def recipe_identity(where) -> str:
+    return PrepRecipe(_config(where)).stage.identity
+
+
+def test_rerun_with_the_same_config_reuses_and_another_config_goes_elsewhere(dataset, monkeypatch):
+    root, manifest, _, where = dataset
+    monkeypatch.setattr(prep, "connect", lambda *a, **k: pytest.fail("Ray started for a cached dataset"))
+    rechunked = _config(where, "routes_per_task=2")  # chunking does not change the data
+    recipe, again = run_prep(rechunked)
+    assert recipe.root == root and again["created_unix"] == manifest["created_unix"]
+    assert recipe.result is not None and recipe.result.reused_from is not None
+    other = PrepRecipe(_config(where, "num_routes=5"))
+    assert other.root.parent == root.parent and other.root != root  # its own folder: nothing to refuse
+    assert other.hash != manifest["config_hash"]
 
 
 def test_missing_corrupt_or_mismatched_data_is_refused(dataset, tmp_path):
-    root, manifest, _ = dataset
+    root, manifest, _, _ = dataset
     with pytest.raises(DatasetError, match="expected deadbeef"):
         read_manifest(root, expected_config_hash="deadbeef")
     broken = tmp_path / "broken"
@@ -176,18 +185,9 @@ def test_prep_command_line_refuses_before_driving_and_writes_nothing(tmp_path, c
         raise AssertionError("prep started work before its config was checked")
 
     monkeypatch.setattr(prep, "connect", no_driving)
-    out = tmp_path / "data"
+    out = tmp_path / "runs"
     with pytest.raises(SystemExit) as exit_info:
-        prep.main([f"output_dir={out}", "tokenizer_vocab_size=200"])
+        prep.main([f"runs_root={out}", "tokenizer_vocab_size=200"])
     assert exit_info.value.code == 2
     assert "tokenizer_vocab_size" in capsys.readouterr().err
     assert not out.exists()  # no shards, no manifest, no folder
-
-
-def test_output_dir_of_another_config_is_refused_before_ray_starts(dataset, monkeypatch):
-    root, _, _ = dataset
-    monkeypatch.setattr(prep, "connect", lambda *a, **k: (_ for _ in ()).throw(AssertionError("Ray started")))
-    other = PrepRecipe(load_config(PrepConfig, DEFAULT_CONFIG, [f"output_dir={root}", "num_routes=5"]))
-    with pytest.raises(ConfigError, match="output_dir.*another config"):
-        other.setup()
-    assert (root / "manifest.json").is_file()  # the refused run invalidated nothing

@@ -1,5 +1,6 @@
 """Stage pretrain: Ray Train learners on learner-tagged nodes, IL lowers validation L2, MLflow run,
-checkpoint that rebuilds its model, resume from the latest checkpoint."""
+checkpoint that rebuilds its model, a rerun of the same identity reuses it. (Resume after a kill, new
+identities for changed configs or data: tests/test_stage_identity.py.)"""
 
 import numpy as np
 import pytest
@@ -7,8 +8,9 @@ from mlflow.tracking import MlflowClient
 
 from clear.config import ConfigError, StageInputError, load_config
 from clear.models.checkpoint import load_checkpoint
+from pipelines import pretrain
 from pipelines.prep import DEFAULT_CONFIG as PREP_CONFIG
-from pipelines.prep import PrepConfig, PrepRecipe
+from pipelines.prep import PrepConfig, run_prep
 from pipelines.pretrain import DEFAULT_CONFIG, PretrainConfig, PretrainRecipe, run_pretrain
 
 
@@ -19,18 +21,17 @@ def _run_pretrain(overrides):
 @pytest.fixture(scope="module")
 def pretrained(ray_cluster, tmp_path_factory):
     root = tmp_path_factory.mktemp("pretrain")
-    prep = PrepRecipe(
-        load_config(
-            PrepConfig,
-            PREP_CONFIG,
-            [f"output_dir={root / 'data'}", "num_routes=4", "max_steps_per_route=60", "routes_per_task=2"],
-        )
+    where = [
+        f"runs_root={root / 'runs'}",
+        f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}",
+        f"tracking.artifact_root={root / 'art'}",
+    ]
+    prep, _ = run_prep(
+        load_config(PrepConfig, PREP_CONFIG, [*where, "num_routes=4", "max_steps_per_route=60", "routes_per_task=2"])
     )
-    prep.setup()
-    prep.run()
     overrides = [
-        f"data_dir={root / 'data'}",
-        f"output_dir={root / 'out'}",
+        f"data_dir={root / 'runs' / 'prep' / 'latest'}",
+        f"runs_root={root / 'runs'}",
         "epochs=3",
         "batch_size=16",
         f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}",
@@ -75,15 +76,17 @@ def test_final_checkpoint_rebuilds_the_model(pretrained):
     assert out.path.shape == (1, 20, 2) and np.isfinite(out.speed.numpy()).all()
 
 
-def test_restart_resumes_from_the_latest_checkpoint(pretrained):
-    recipe, _, overrides, _, _ = pretrained
-    resumed, _ = _run_pretrain([o for o in overrides if not o.startswith("epochs=")] + ["epochs=4"])
-    epochs = _history(resumed, "epoch")
-    assert [value for _, value in epochs] == [4.0]  # only the missing epoch ran
-    first_steps = _history(recipe, "global_step")
-    steps = _history(resumed, "global_step")
-    per_epoch = first_steps[-1][1] / 3
-    assert steps[-1][1] == pytest.approx(4 * per_epoch)  # the step counter continued
+def test_outputs_live_in_the_identity_folder_and_a_rerun_reuses_them(pretrained, monkeypatch):
+    recipe, final, overrides, root, _ = pretrained
+    assert final == root / "runs" / "pretrain" / recipe.identity / "vla.pt"
+    assert (root / "runs" / "pretrain" / "latest" / "vla.pt").resolve() == final
+    ray_train = root / "runs" / "pretrain" / recipe.identity / "ray_train" / f"pretrain-{recipe.identity}"
+    assert any(ray_train.glob("checkpoint_*"))  # the Ray Train run is named after the identity too
+    monkeypatch.setattr(pretrain, "connect", lambda *a, **k: pytest.fail("Ray started for a cached result"))
+    again, final_again = _run_pretrain(overrides)
+    assert final_again == final and again.cached is not None
+    assert again.tracker.run_id == recipe.tracker.run_id  # standalone: the run that made it, unchanged
+    assert [step for step, _ in _history(again, "epoch")] == [1, 2, 3]
 
 
 def test_bad_pretrain_input_is_refused(tmp_path):

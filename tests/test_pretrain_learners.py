@@ -37,26 +37,35 @@ def test_every_rank_gets_the_same_number_of_samples_and_all_samples_are_used(num
 
 @pytest.fixture(scope="module")
 def dataset(ray_cluster, tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("pretrain_learners") / "data"
+    root = tmp_path_factory.mktemp("pretrain_learners")
     prep = PrepRecipe(
         load_config(
             PrepConfig,
             PREP_CONFIG,
-            [f"output_dir={root}", "num_routes=2", "max_steps_per_route=30", "routes_per_task=1"],
+            [
+                f"runs_root={root / 'runs'}",
+                f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}",
+                f"tracking.artifact_root={root / 'art'}",
+                "num_routes=2",
+                "max_steps_per_route=30",
+                "routes_per_task=1",
+            ],
         )
     )
     prep.setup()
     prep.run()
-    return root
+    prep.cleanup()
+    return prep.root  # <root>/runs/prep/<identity>
 
 
-def _config(root: Path, overrides: list[str]) -> PretrainConfig:
+def _config(dataset: Path, overrides: list[str]) -> PretrainConfig:
+    root = dataset.parents[2]
     return load_config(
         PretrainConfig,
         DEFAULT_CONFIG,
         [
-            f"data_dir={root / 'data'}",
-            f"output_dir={root / 'out'}",
+            f"data_dir={dataset}",
+            f"runs_root={root / 'runs'}",
             f"num_workers={LEARNERS}",
             f"cluster.learner_resource={PAIR_RESOURCE}",
             f"cluster.local_resources.{PAIR_RESOURCE}={LEARNERS}",
@@ -79,7 +88,7 @@ def test_two_learners_on_an_odd_sample_count_finish_with_equal_steps(ray_cluster
     node = ray_cluster.cluster.add_node(num_cpus=LEARNERS, resources={PAIR_RESOURCE: LEARNERS})
     ray_cluster.cluster.wait_for_nodes()
     try:
-        recipe, final = run_pretrain(_config(dataset.parent, ["epochs=1", f"batch_size={batch_size}"]))
+        recipe, final = run_pretrain(_config(dataset, ["epochs=1", f"batch_size={batch_size}"]))
     finally:
         ray_cluster.cluster.remove_node(node)
     client = MlflowClient(tracking_uri=recipe.tracker.uri)

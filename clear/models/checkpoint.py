@@ -43,8 +43,8 @@ class CheckpointNotFoundError(CheckpointError, FileNotFoundError):
 
 # Which stage writes each kind of checkpoint (for the "what to do" half of an error message).
 _WRITTEN_BY = {
-    "VLA": "the pretrain stage (its output_dir/vla.pt)",
-    "policy": "the finetune stage (its output_dir/finetuned.pt)",
+    "VLA": "the pretrain stage (runs/pretrain/latest/vla.pt)",
+    "policy": "the finetune stage (runs/finetune/latest/finetuned.pt)",
 }
 
 

@@ -4,21 +4,33 @@ The driver creates the run and passes its id to the learner group; rank 0 logs t
 ``MlflowClient`` (no global active-run state inside Ray workers). A relative sqlite URI is made
 absolute first, because Ray workers do not share the driver's working directory. Local default:
 ``sqlite:///mlflow.db`` next to where the job was started, browsed with ``mlflow ui`` (127.0.0.1).
+
+A training loop logs through a ``MetricBuffer``: metrics reach MLflow only once the checkpoint that
+covers them is written, so a run killed and resumed from that checkpoint neither loses nor repeats a
+step (see ``MetricBuffer``). A stage's run is reopened, not replaced, when the stage resumes
+(``Tracker.reopen``; ``clear.platform.stages`` decides when).
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mlflow.entities import Metric, Param, RunTag
+from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from clear.config import ConfigError
 
 PARAM_VALUE_LIMIT = 6000  # MLflow's limit on one param value
+PARENT_TAG = "mlflow.parentRunId"  # MLflow's own tag for nested runs (the UI folds children under it)
+PROBE_TIMEOUT_S = 3.0  # an MLflow server that does not answer /health within this is unreachable
 
 
 @dataclass
@@ -41,6 +53,35 @@ def resolve_tracking_uri(uri: str) -> str:
     if uri.startswith(prefix) and not uri.startswith(prefix + "/"):
         return prefix + str(Path(uri[len(prefix) :]).resolve())
     return uri
+
+
+def probe_tracking(
+    config: TrackingConfig, key: str = "tracking.tracking_uri", timeout_s: float = PROBE_TIMEOUT_S
+) -> None:
+    """Raise ``ConfigError`` (naming ``key``) if runs could not be recorded at ``config.tracking_uri``.
+
+    Why before any work: MLflow's HTTP client retries an unreachable server for minutes, and a stage
+    would only find out after Ray started (or, in ``full.py``, after earlier stages ran). An http(s)
+    server must answer ``/health`` within ``timeout_s`` (any HTTP answer counts: it is reachable); a
+    sqlite file's folder must exist (MLflow creates the file, not the folder).
+    """
+    uri = resolve_tracking_uri(config.tracking_uri)
+    if uri.startswith(("http://", "https://")):
+        try:
+            with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout_s):
+                pass
+        except urllib.error.HTTPError:
+            return  # it answered (e.g. behind auth): reachable, MLflow reports anything else itself
+        except (urllib.error.URLError, OSError) as error:
+            reason = getattr(error, "reason", error)
+            raise ConfigError(
+                f"config key '{key}': no MLflow server answers at {uri} within {timeout_s:g} s ({reason}); "
+                "start it (see README, 'MLflow') or record locally with tracking_uri=sqlite:///mlflow.db"
+            ) from None
+    elif uri.startswith("sqlite:///"):
+        folder = Path(uri[len("sqlite:///") :]).parent
+        if not folder.is_dir():
+            raise ConfigError(f"config key '{key}': the sqlite file's folder {folder} does not exist")
 
 
 def flatten(values: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
@@ -79,9 +120,38 @@ class Tracker:
             experiment_id = experiment.experiment_id
         run = client.create_run(experiment_id, run_name=run_name, tags=dict(tags))
         self.run_id = run.info.run_id
-        for key, value in flatten(params).items():
-            client.log_param(self.run_id, key, value)
+        client.log_batch(self.run_id, params=[Param(k, v) for k, v in flatten(params).items()])
         return self.run_id
+
+    def reopen(self, run_id: str, tags: Mapping[str, str] | None = None) -> None:
+        """Continue ``run_id`` (a killed or failed attempt of the same stage): status back to RUNNING.
+
+        Params are not logged again: the run already holds them, and MLflow refuses a changed value
+        (a key left out of the stage's identity may differ on the resumed attempt).
+        """
+        self.run_id = run_id
+        self.client.update_run(run_id, status="RUNNING")
+        self.set_tags(tags or {})
+
+    def status(self, run_id: str | None = None) -> str | None:
+        """The run's MLflow status (RUNNING, FINISHED, FAILED, KILLED), None if the store lacks it."""
+        try:
+            run = self.client.get_run(run_id or self.active_run_id)
+        except MlflowException:
+            return None
+        return None if run.info.lifecycle_stage == "deleted" else run.info.status
+
+    def find_runs(self, filter_string: str) -> list[str]:
+        """Ids of this experiment's runs matching an MLflow search filter, the newest first."""
+        client = self.client
+        experiment = client.get_experiment_by_name(self.experiment)
+        if experiment is None:
+            return []
+        runs = client.search_runs([experiment.experiment_id], filter_string, order_by=["attributes.start_time DESC"])
+        return [run.info.run_id for run in runs]
+
+    def tags(self, run_id: str | None = None) -> dict[str, str]:
+        return dict(self.client.get_run(run_id or self.active_run_id).data.tags)
 
     @property
     def active_run_id(self) -> str:
@@ -90,10 +160,16 @@ class Tracker:
             raise RuntimeError("Tracker has no MLflow run: call start() first or pass run_id")
         return self.run_id
 
-    def log_metrics(self, metrics: Mapping[str, float], step: int) -> None:
+    def log_metrics(self, metrics: Mapping[str, float], step: int, timestamp_ms: int | None = None) -> None:
+        stamp = int(time.time() * 1000) if timestamp_ms is None else timestamp_ms
+        batch = [Metric(key, float(value), stamp, step) for key, value in metrics.items()]
+        self.client.log_batch(self.active_run_id, metrics=batch)
+
+    def logged_points(self) -> set[tuple[str, int]]:
+        """Every (metric key, step) the run holds: what a resumed loop must not log again."""
         client, run_id = self.client, self.active_run_id
-        for key, value in metrics.items():
-            client.log_metric(run_id, key, float(value), step=step)
+        keys = client.get_run(run_id).data.metrics
+        return {(key, m.step) for key in keys for m in client.get_metric_history(run_id, key)}
 
     def log_artifact(self, path: str | os.PathLike, artifact_path: str | None = None) -> None:
         self.client.log_artifact(self.active_run_id, str(path), artifact_path)
@@ -101,5 +177,60 @@ class Tracker:
     def set_tag(self, key: str, value: str) -> None:
         self.client.set_tag(self.active_run_id, key, value)
 
+    def set_tags(self, tags: Mapping[str, str]) -> None:
+        if tags:
+            self.client.log_batch(self.active_run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
+
     def end(self, status: str = "FINISHED") -> None:
         self.client.set_terminated(self.active_run_id, status=status)
+
+
+class MetricBuffer:
+    """Per-step metrics held back until the checkpoint that covers them is written.
+
+    A training loop ``add``s each update's (epoch's) metrics here instead of logging them. At a
+    checkpoint it saves ``pending()`` inside the checkpoint, reports the checkpoint (Ray Train uploads
+    it before ``report`` returns), then ``flush``es: the buffered steps go to MLflow in one batch. So
+    what MLflow holds is always covered by a checkpoint: a run killed after update k resumes from the
+    checkpoint at or before k, and the updates it redoes were never logged (nothing twice). A run
+    killed between the upload and the flush resumes from that checkpoint: ``replay`` logs its pending
+    steps (nothing lost). What MLflow already holds is read once at the start (``logged_points``) and
+    skipped, which also covers a checkpoint uploaded and flushed but not yet registered by Ray Train
+    when the run died (that update is redone; its first logged values stay).
+
+    ``tracker`` None (ranks other than 0) makes it a no-op.
+    """
+
+    def __init__(self, tracker: Tracker | None):
+        self.tracker = tracker
+        self.entries: list[dict[str, Any]] = []
+        self.logged = tracker.logged_points() if tracker is not None else set()
+
+    def add(self, metrics: Mapping[str, float], step: int) -> None:
+        if self.tracker is not None:
+            values = {key: float(value) for key, value in metrics.items()}
+            self.entries.append({"step": int(step), "timestamp_ms": int(time.time() * 1000), "metrics": values})
+
+    def pending(self) -> list[dict[str, Any]]:
+        """The steps not yet in MLflow (plain lists and dicts: ``torch.load(weights_only=True)`` reads them)."""
+        return [dict(entry) for entry in self.entries]
+
+    def replay(self, entries: Sequence[Mapping[str, Any]]) -> None:
+        """Log what a restored checkpoint covers but MLflow may not hold yet (see the class docstring)."""
+        self.entries = [dict(entry) for entry in entries] + self.entries
+        self.flush()
+
+    def flush(self) -> None:
+        if self.tracker is None or not self.entries:
+            self.entries = []
+            return
+        batch: dict[tuple[str, int], Metric] = {}
+        for entry in self.entries:
+            step = int(entry["step"])
+            for key, value in entry["metrics"].items():
+                if (key, step) not in self.logged and (key, step) not in batch:
+                    batch[key, step] = Metric(key, float(value), int(entry["timestamp_ms"]), step)
+        if batch:
+            self.tracker.client.log_batch(self.tracker.active_run_id, metrics=list(batch.values()))
+            self.logged.update(batch)
+        self.entries = []

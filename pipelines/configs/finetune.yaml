@@ -1,9 +1,8 @@
 # Stage finetune, local default (laptop, 2 CPUs): one CPU learner, one simulator actor with 4 envs in
 # 2 alternating groups, residual waypoint policy on the tiny VLA from the pretrain stage.
 # Scaling-ladder points: scaling_point=10M|40M|100M. Action-space ablation: policy.action_space=control.
-pretrain_checkpoint: runs/pretrain/vla.pt
-output_dir: runs/finetune
-run_name: finetune
+pretrain_checkpoint: runs/pretrain/latest/vla.pt   # the last VLA pretrain made or reused
+runs_root: runs              # finetuned.pt goes to runs/finetune/<identity>/ (runs/finetune/latest)
 total_samples: 8192
 num_learners: 1
 rollout_groups: 2

@@ -3,9 +3,8 @@
 # DD-PPO with total / mini batch 16384 / 4096 over 100M samples.
 # Submit: ray job submit --working-dir . -- python pipelines/finetune.py --config pipelines/configs/finetune_paper.yaml
 # Scaling ladder: add scaling_point=10M (1024 / 256) or scaling_point=40M (4096 / 1024).
-pretrain_checkpoint: runs/pretrain/vla.pt
-output_dir: runs/finetune_paper
-run_name: finetune_paper
+pretrain_checkpoint: runs/pretrain/latest/vla.pt
+runs_root: runs              # runs/finetune/<identity>/: its own identity, apart from the local runs
 total_samples: 100000000
 num_learners: 8
 use_gpu: true

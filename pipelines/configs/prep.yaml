@@ -1,5 +1,5 @@
 # Stage prep, local default: a dataset small enough to drive in a couple of minutes on 2 cores.
-output_dir: runs/data
+runs_root: runs            # the dataset goes to runs/prep/<identity>/ (runs/prep/latest: the last one)
 num_routes: 16
 max_steps_per_route: 300
 sample_every: 2

@@ -1,9 +1,8 @@
 # Stage pretrain at the paper's scale (CLEAR / SimLingo): InternVL3-1B with LoRA on 8 GPU learners,
 # AdamW lr 3e-5, weight decay 0.1, cosine schedule, 14 epochs, per-GPU batch 12 (global 96).
 # Needs the InternVL3-1B weights on local disk (model.pretrained_path) and learner-tagged GPU nodes.
-data_dir: runs/data
-output_dir: runs/pretrain_paper
-run_name: pretrain_paper
+data_dir: runs/prep/latest
+runs_root: runs              # runs/pretrain/<identity>/: its own identity, apart from the local runs
 epochs: 14
 batch_size: 12
 num_workers: 8

@@ -1,0 +1,486 @@
+"""Stage identity and the run folder it owns: a rerun never returns another config's result, and two
+runs never write into one folder.
+
+Identity. ``stage_identity(stage, config, inputs)`` hashes the stage's name, its resolved config and
+its inputs' content hashes (the dataset's shard checksums, the checkpoint file's SHA-256). Left out are
+the keys that only say where or how a stage runs, not what it computes: ``runs_root``, ``tracking``
+and ``cluster`` at any depth, and each config class's ``IDENTITY_EXCLUDE`` (dotted paths; e.g.
+pretrain's ``max_failures`` and ``cpus_per_worker``, and ``data_dir``, whose content is an input
+instead of its path). A changed config or a rebuilt input is a new identity: a new folder, a new Ray
+Train run and a new MLflow run, never a resume of another identity's checkpoint.
+
+Layout, ``<runs_root>/<stage>/<identity>/``:
+
+    .lock          flock'd (exclusive, non-blocking) by the run in progress; it holds that run's pid,
+                   host, start time, command line and MLflow run id, which a refused second run prints
+    run.json       the stage's MLflow run (id, tracking URI): a resumed stage reopens that run
+    complete.json  written last, atomically: the outputs and the SHA-256 and size of each of their files
+    ...            the stage's own files (Ray Train storage in ray_train/, vla.pt, dataset shards)
+
+``<runs_root>/<stage>/latest`` is a relative symlink to the identity that last completed or was reused
+(replaced atomically), so ``runs/pretrain/latest/vla.pt`` is always a finished checkpoint.
+
+``StageRun.open`` decides, holding the lock:
+
+- complete.json there and every file matches it -> reused, nothing runs; under a pipeline parent a
+  child run tagged ``reused=true``, ``reused_from=<the FINISHED run>`` records the reuse;
+- complete.json there but a file is missing or changed, or ``force`` -> rebuilt: the folder is emptied
+  first, so nothing the old run left survives (stale shards, old Ray Train checkpoints);
+- run.json there but no complete.json -> an attempt that was killed or failed: its MLflow run is
+  reopened (status RUNNING again, metrics continue) and its files stay, so Ray Train resumes from
+  the latest checkpoint in ray_train/;
+- nothing there -> a new MLflow run.
+
+Folders of the same stage whose attempt died (lock free, no complete.json, MLflow run still RUNNING)
+are closed as KILLED by the next run of that stage, so no run stays RUNNING forever.
+
+Adopting it in a recipe (about ten lines; ``pipelines/pretrain.py`` is the model)::
+
+    @dataclass
+    class EvaluateConfig:
+        runs_root: str = "runs"  # outputs go to <runs_root>/evaluate/<identity>/
+        IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("checkpoint", "num_workers")  # where / how
+
+    def setup(self):                                   # EvaluateRecipe(config, options: StageOptions)
+        probe_tracking(cfg.tracking)
+        identity = stage_identity("evaluate", cfg, {"policy": sha256_file(cfg.checkpoint)})
+        self.stage = StageRun(cfg.runs_root, "evaluate", identity, self.tracker, self.options)
+        self.cached = self.stage.open(to_dict(cfg), tags={"policy": cfg.checkpoint})  # reuse/resume/new
+    def run(self):
+        if self.cached is not None:
+            return self.cached                         # .outputs["summary"], .mlflow_run_id
+        ...  # write into self.stage.folder; Ray Train: run_name=self.stage.run_name,
+             # storage_path=self.stage.folder / "ray_train"; log metrics via self.tracker
+        return self.stage.complete({"summary": self.stage.folder / "summary.json"})
+    def cleanup(self, status):
+        self.stage.close(status)                      # FAILED / KILLED unless completed; unlocks
+
+``full.py`` passes ``StageOptions(force=..., parent_run_id=...)`` and reads the ``StageResult``.
+The lock is ``fcntl.flock``: local file systems, and NFS on Linux (where flock is emulated by fcntl
+locks). A process killed with SIGKILL releases it with its file descriptors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import socket
+import sys
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mlflow.exceptions import MlflowException
+
+from clear.atomic import write_json_atomic
+from clear.config import StageInputError
+from clear.data.shards import sha256_file
+from clear.platform.tracking import PARENT_TAG, Tracker
+
+IDENTITY_LENGTH = 12  # hex digits: folder names stay short, collisions stay out of reach (48 bits)
+IDENTITY_VERSION = 1  # bump when what goes into an identity changes, so old folders are not reused
+SHARED_KEYS = frozenset({"runs_root", "tracking", "cluster"})  # where / how a stage runs, at any depth
+LOCK_FILE = ".lock"
+RUN_FILE = "run.json"
+COMPLETE_FILE = "complete.json"
+LATEST = "latest"
+LOCK_TRIES = 5  # a peer closing orphans holds a sibling's lock for milliseconds: retry briefly first
+LOCK_RETRY_S = 0.1
+
+
+class StageBusyError(StageInputError):
+    """Another process runs the same stage identity (it holds the folder's lock)."""
+
+
+def identity_config(config: Any, exclude: Iterable[str] = ()) -> Any:
+    """``config`` as plain data without the keys that do not change what a stage computes.
+
+    Dataclasses contribute their ``IDENTITY_EXCLUDE`` (dotted paths below them); ``SHARED_KEYS`` go at
+    every depth.
+    """
+    exclude = set(exclude)
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        exclude |= set(getattr(type(config), "IDENTITY_EXCLUDE", ()))
+        items: Iterable[tuple[str, Any]] = ((f.name, getattr(config, f.name)) for f in dataclasses.fields(config))
+    elif isinstance(config, Mapping):
+        items = config.items()
+    elif isinstance(config, (list, tuple)):
+        return [identity_config(item) for item in config]
+    else:
+        return config
+    out = {}
+    for key, value in items:
+        key = str(key)
+        if key in SHARED_KEYS or key in exclude:
+            continue
+        below = [name.split(".", 1)[1] for name in exclude if name.startswith(key + ".")]
+        out[key] = identity_config(value, below)
+    return out
+
+
+def hash_payload(payload: Any, length: int = IDENTITY_LENGTH) -> str:
+    text = json.dumps(payload, sort_keys=True, default=str).encode()
+    return hashlib.sha256(text).hexdigest()[:length]
+
+
+def stage_identity(stage: str, config: Any, inputs: Mapping[str, str]) -> str:
+    """Short hex hash of the stage, its resolved config (see ``identity_config``) and its inputs' hashes."""
+    return hash_payload(
+        {"stage": stage, "version": IDENTITY_VERSION, "config": identity_config(config), "inputs": dict(inputs)}
+    )
+
+
+def add_force_flag(parser: Any) -> None:
+    """The ``--force`` flag of a stage's command line (``clear.config.parse_stage_command``)."""
+    parser.add_argument(
+        "--force", action="store_true", help="run again even if a verified result of this identity exists"
+    )
+
+
+@dataclass(frozen=True)
+class StageOptions:
+    """How a caller (``full.py``, a stage's command line) runs a stage; not part of its identity."""
+
+    force: bool = False  # rebuild even if a verified result exists (the folder is emptied first)
+    parent_run_id: str | None = None  # MLflow run to nest this stage's run under (the pipeline's)
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What a finished (or reused) stage hands over: its folder, outputs and MLflow run."""
+
+    stage: str
+    identity: str
+    folder: Path
+    mlflow_run_id: str  # this run's record: the run that made the outputs, or the child noting reuse
+    outputs: dict[str, Path] = field(default_factory=dict)
+    reused_from: str | None = None  # the FINISHED run whose outputs were reused (None: made now)
+
+    @property
+    def producer_run_id(self) -> str:
+        """The run that made the outputs (and holds their metrics)."""
+        return self.reused_from or self.mlflow_run_id
+
+
+def verify_outputs(folder: Path, marker: Mapping[str, Any]) -> str | None:
+    """None if every file complete.json lists is there with its size and checksum, else what is wrong."""
+    try:
+        files, outputs = dict(marker["files"]), dict(marker["outputs"])
+    except (KeyError, TypeError, ValueError):
+        return f"{folder / COMPLETE_FILE} is incomplete"
+    for relative, expected in sorted(files.items()):
+        path = folder / relative
+        if not path.is_file():
+            return f"{path} is missing"
+        if path.stat().st_size != expected.get("bytes") or sha256_file(path) != expected.get("sha256"):
+            return f"{path} does not match its checksum (truncated or modified)"
+    for relative in outputs.values():
+        if not (folder / relative).exists():
+            return f"{folder / relative} is missing"
+    return None
+
+
+def read_marker(folder: Path) -> dict[str, Any] | None:
+    """The folder's complete.json (None if absent or unreadable: then the stage is not complete)."""
+    try:
+        marker = json.loads((folder / COMPLETE_FILE).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return marker if isinstance(marker, dict) else None
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        payload = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+    return payload if isinstance(payload, dict) else {}
+
+
+def _try_flock(fd: int, mode: int) -> bool:
+    try:
+        fcntl.flock(fd, mode | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
+
+
+class StageRun:
+    """One stage identity's folder, held for the length of one run (see the module docstring).
+
+    ``reuse=False`` (the pipeline's own record): a completed folder starts a new run instead of being
+    reused; an incomplete one still resumes.
+    """
+
+    def __init__(
+        self,
+        runs_root: str | Path,
+        stage: str,
+        identity: str,
+        tracker: Tracker,
+        options: StageOptions | None = None,
+        *,
+        reuse: bool = True,
+    ):
+        self.stage, self.identity, self.tracker = stage, identity, tracker
+        self.options = options or StageOptions()
+        self.reuse = reuse
+        self.stage_dir = Path(runs_root).resolve() / stage
+        self.folder = self.stage_dir / identity
+        self.run_name = f"{stage}-{identity}"  # the MLflow run name and the Ray Train run name
+        self.resumed = False  # an earlier attempt's MLflow run was reopened
+        self.result: StageResult | None = None
+        self._fd: int | None = None
+        self._started = False  # this StageRun started or reopened the MLflow run (and must end it)
+
+    # -- the lock -----------------------------------------------------------------------------------
+    def _lock(self) -> None:
+        if self.stage_dir.exists() and not self.stage_dir.is_dir():
+            raise StageInputError(f"{self.stage_dir} is a file, not a folder of {self.stage} runs: move it away")
+        self.folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        for attempt in range(LOCK_TRIES):
+            if _try_flock(fd, fcntl.LOCK_EX):
+                break
+            if attempt == LOCK_TRIES - 1:
+                holder = self._holder(fd)
+                os.close(fd)
+                raise StageBusyError(
+                    f"{self.stage} {self.identity} is already running in {self.folder}: {holder}. Wait "
+                    "for it to finish or stop it; this run changed nothing"
+                )
+            time.sleep(LOCK_RETRY_S)
+        self._fd = fd
+        self._write_holder()
+
+    def _holder(self, fd: int) -> str:
+        try:
+            info = json.loads(os.pread(fd, 1 << 16, 0).decode())
+            started = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(float(info["started_unix"])))
+            return (
+                f"pid {info['pid']} on {info['host']} since {started} "
+                f"(MLflow run {info.get('mlflow_run_id') or 'not started yet'}; command: {info.get('argv', '?')})"
+            )
+        except (OSError, ValueError, KeyError, TypeError):
+            return f"another process holds its lock {self.folder / LOCK_FILE}"
+
+    def _write_holder(self) -> None:
+        assert self._fd is not None
+        info = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started_unix": time.time(),
+            "argv": " ".join(sys.argv),
+            "mlflow_run_id": self.tracker.run_id if self._started else None,
+        }
+        # Written in place: the lock belongs to this file's inode, which a rename would replace.
+        data = json.dumps(info).encode()
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, data, 0)
+
+    def _unlock(self) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+    # -- opening --------------------------------------------------------------------------------------
+    def open(self, params: Mapping[str, Any], tags: Mapping[str, str] | None = None) -> StageResult | None:
+        """Lock the folder, then: the verified cached result (nothing to run), or None once the folder
+        is ready (emptied for a rebuild, kept for a resume) and the MLflow run started or reopened.
+
+        A ``StageBusyError`` if another process holds this identity; nothing is changed then.
+        """
+        self._lock()
+        try:
+            return self._open(params, dict(tags or {}))
+        except BaseException:
+            self.close("FAILED")
+            raise
+
+    def _open(self, params: Mapping[str, Any], tags: dict[str, str]) -> StageResult | None:
+        marker = read_marker(self.folder)
+        fresh_because = None
+        if self.options.force:
+            fresh_because = "forced"
+        elif marker is not None and not self.reuse:
+            fresh_because = "new attempt after a completed one"
+        elif marker is not None:
+            problem = verify_outputs(self.folder, marker)
+            if problem is None:
+                return self._reuse(marker, params, tags)
+            fresh_because = f"outputs failed verification: {problem}"
+            print(f"{self.stage}: {self.run_name} is rebuilt: {problem}", file=sys.stderr)
+        if fresh_because is not None:
+            self.clear()
+            (self.folder / RUN_FILE).unlink(missing_ok=True)
+            tags["fresh_because"] = fresh_because
+        self._close_orphans()
+        tags.update(stage=self.stage, stage_identity=self.identity)
+        parent = self.options.parent_run_id
+        previous = _read_json(self.folder / RUN_FILE)
+        previous_id = previous.get("mlflow_run_id")
+        if previous_id and previous.get("tracking_uri") == self.tracker.uri and self.tracker.status(previous_id):
+            old_parent = self.tracker.tags(previous_id).get(PARENT_TAG)
+            if parent is not None and old_parent != parent:
+                tags.update({PARENT_TAG: parent, "previous_parent_run_id": str(old_parent)})
+            attempts = int(self.tracker.tags(previous_id).get("attempts", "1")) + 1
+            self.tracker.reopen(previous_id, {**tags, "attempts": str(attempts)})
+            self.resumed = True
+            print(
+                f"{self.stage}: resuming {self.run_name} (MLflow run {previous_id}, attempt {attempts})",
+                file=sys.stderr,
+            )
+        else:
+            if previous_id:  # recorded in another tracking store, or deleted there: link it, start anew
+                tags.update(previous_mlflow_run_id=previous_id, previous_tracking_uri=str(previous.get("tracking_uri")))
+            if parent is not None:
+                tags[PARENT_TAG] = parent
+            self.tracker.start(self.run_name, params, {**tags, "attempts": "1"})
+        self._started = True
+        write_json_atomic(
+            self.folder / RUN_FILE,
+            {
+                "mlflow_run_id": self.tracker.active_run_id,
+                "tracking_uri": self.tracker.uri,
+                "experiment": self.tracker.experiment,
+                "stage": self.stage,
+                "identity": self.identity,
+            },
+        )
+        self._write_holder()
+        return None
+
+    def _reuse(self, marker: Mapping[str, Any], params: Mapping[str, Any], tags: dict[str, str]) -> StageResult:
+        producer = str(marker.get("mlflow_run_id", ""))
+        status = self.tracker.status(producer) if producer else None
+        if status == "RUNNING":  # killed after writing complete.json, before ending its run
+            self.tracker.client.set_terminated(producer, "FINISHED")
+        outputs = {name: (self.folder / relative).resolve() for name, relative in marker["outputs"].items()}
+        parent = self.options.parent_run_id
+        run_id = producer
+        # A parent reopened after a kill may already hold the record of these outputs (the run that made
+        # them, or a child noting their reuse): one record per stage and parent.
+        recorded = [] if parent is None else self._records_under(parent, producer)
+        if recorded:
+            run_id = recorded[0]
+            self.tracker.run_id = run_id
+        elif parent is not None:
+            run_id = self.tracker.start(
+                self.run_name,
+                params,
+                {
+                    **tags,
+                    "stage": self.stage,
+                    "stage_identity": self.identity,
+                    PARENT_TAG: parent,
+                    "reused": "true",
+                    "reused_from": producer,
+                    **{f"output.{name}": str(path) for name, path in outputs.items()},
+                },
+            )
+            self.tracker.end("FINISHED")
+        else:
+            self.tracker.run_id = producer
+        self._point_latest()
+        print(f"{self.stage}: reusing {self.folder} (verified; made by MLflow run {producer})", file=sys.stderr)
+        self.result = StageResult(self.stage, self.identity, self.folder, run_id, outputs, reused_from=producer)
+        return self.result
+
+    def _records_under(self, parent: str, producer: str) -> list[str]:
+        """FINISHED runs nested under ``parent`` that are ``producer`` or note reusing its outputs."""
+        candidates = self.tracker.find_runs(
+            f"tags.`{PARENT_TAG}` = '{parent}' and tags.stage = '{self.stage}' and "
+            f"tags.stage_identity = '{self.identity}' and attributes.status = 'FINISHED'"
+        )
+        return [run for run in candidates if run == producer or self.tracker.tags(run).get("reused_from") == producer]
+
+    def _close_orphans(self) -> None:
+        """Mark KILLED the still-RUNNING MLflow runs of this stage's other folders whose process died."""
+        for sibling in sorted(self.stage_dir.iterdir()):
+            if sibling == self.folder or sibling.is_symlink() or not sibling.is_dir():
+                continue
+            record = _read_json(sibling / RUN_FILE)
+            run_id = record.get("mlflow_run_id")
+            lock = sibling / LOCK_FILE
+            if not run_id or record.get("tracking_uri") != self.tracker.uri or (sibling / COMPLETE_FILE).exists():
+                continue
+            if not lock.exists():
+                continue
+            fd = os.open(lock, os.O_RDONLY)
+            try:
+                if not _try_flock(fd, fcntl.LOCK_SH):
+                    continue  # alive
+                try:
+                    if self.tracker.status(run_id) == "RUNNING":
+                        client = self.tracker.client
+                        client.set_tag(run_id, "closed_as_orphan_by", self.run_name)
+                        client.set_terminated(run_id, "KILLED")
+                except MlflowException:
+                    pass  # best effort: a store hiccup must not stop this stage
+            finally:
+                os.close(fd)
+
+    # -- the folder -------------------------------------------------------------------------------------
+    def clear(self) -> None:
+        """Remove what an earlier attempt left in the folder (its lock and MLflow record stay)."""
+        (self.folder / COMPLETE_FILE).unlink(missing_ok=True)  # first: a half-cleared folder is never "complete"
+        for child in self.folder.iterdir():
+            if child.name in (LOCK_FILE, RUN_FILE):
+                continue
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child)
+            else:
+                child.unlink()
+
+    def _point_latest(self) -> None:
+        link = self.stage_dir / LATEST
+        if link.exists() and not link.is_symlink():
+            raise StageInputError(f"{link} is not a symlink (it points at the last {self.stage} run): move it away")
+        staging = self.stage_dir / f".{LATEST}.{os.getpid()}"
+        staging.unlink(missing_ok=True)
+        os.symlink(self.identity, staging)  # relative: the runs folder can move
+        os.replace(staging, link)
+
+    # -- closing ------------------------------------------------------------------------------------------
+    def complete(self, outputs: Mapping[str, Path], files: Iterable[Path] | None = None) -> StageResult:
+        """Record the outputs (``files``: what to checksum; default the outputs that are files), end the
+        MLflow run FINISHED, point ``latest`` here. The outputs must lie inside the folder."""
+        outputs = {name: Path(path).resolve() for name, path in outputs.items()}
+        files = (
+            [Path(p).resolve() for p in files] if files is not None else [p for p in outputs.values() if p.is_file()]
+        )
+        folder = self.folder.resolve()
+        marker = {
+            "stage": self.stage,
+            "identity": self.identity,
+            "mlflow_run_id": self.tracker.active_run_id,
+            "finished_unix": time.time(),
+            "outputs": {name: str(path.relative_to(folder)) for name, path in outputs.items()},
+            "files": {
+                str(path.relative_to(folder)): {"sha256": sha256_file(path), "bytes": path.stat().st_size}
+                for path in files
+            },
+        }
+        self.tracker.set_tags({f"output.{name}": str(path) for name, path in outputs.items()})
+        write_json_atomic(self.folder / COMPLETE_FILE, marker)
+        self.tracker.end("FINISHED")
+        self._started = False
+        self._point_latest()
+        self.result = StageResult(self.stage, self.identity, self.folder, self.tracker.active_run_id, outputs)
+        return self.result
+
+    def close(self, status: str = "FAILED") -> None:
+        """End the MLflow run with ``status`` unless it completed or was reused; release the lock."""
+        try:
+            if self._started:
+                self._started = False
+                self.tracker.end(status)
+        finally:
+            self._unlock()
