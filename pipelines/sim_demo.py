@@ -1,14 +1,16 @@
 """Simulator demo (the main job until the full pipeline exists).
 
 The privileged expert drives routes of a suite through the simulator pool (Ray actors placed by the
-simulator resource tag), the episode metrics are aggregated like an evaluation table, and one episode
-is recorded as a GIF with the executed waypoints drawn on it.
+simulator resource tag, or in-process with ``pool.backend=local``) with the episode runner, one episode
+per (route, seed) job; the results are aggregated like an evaluation table, and one episode is recorded
+as a GIF with the executed waypoints drawn on it.
 
     python pipelines/sim_demo.py [--config pipelines/configs/sim_demo.yaml] [key=value ...]
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -20,8 +22,11 @@ from clear.config import ConfigError, config_section, parse_stage_args, stage_ma
 from clear.envs import DriveEnv, DriveEnvConfig, DriveEnvFactory, make_env_config
 from clear.envs.recording import record_episode
 from clear.envs.routes import suite_size
-from clear.envs.suite_eval import aggregate
-from clear.platform import ClusterConfig, SimPoolConfig, SimulatorPool, connect, shutdown
+from clear.eval.aggregate import summarize
+from clear.eval.policies import ExpertPolicy
+from clear.eval.results import EpisodeResult
+from clear.platform import ClusterConfig, Pool, SimPoolConfig, build_pool, connect, derive_seed, shutdown
+from clear.platform.episode_runner import EpisodeJob, EpisodeRunner
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "sim_demo.yaml"
 
@@ -30,7 +35,7 @@ DEFAULT_CONFIG = Path(__file__).parent / "configs" / "sim_demo.yaml"
 class SimDemoConfig:
     """What the demo runs."""
 
-    episodes: int = 10  # finished episodes to collect through the pool
+    episodes: int = 10  # episodes to drive through the pool, on routes spread over the suite
     output_dir: str = "runs/sim_demo"  # summary.json and episode.gif go here
     record_route_id: int = 0  # route of the suite to record as a GIF (in-process)
     seed: int = 0
@@ -52,21 +57,16 @@ class SimDemoConfig:
             )
 
 
-def drive_expert_through_pool(pool: SimulatorPool, episodes: int, seed: int) -> list[dict]:
-    """Step every env with the expert's actions (computed in the actors) until ``episodes`` end."""
-    pool.reset(seed=seed)
-    actions = pool.expert_actions()
-    finished: list[dict] = []
-    while len(finished) < episodes:
-        batch = pool.step(actions, with_expert=True)
-        for row, info in enumerate(batch.infos):
-            if (batch.terminated[row] or batch.truncated[row]) and "final_info" in info:
-                final = info["final_info"]
-                metrics = dict(final["episode_metrics"])
-                metrics.update(route_id=final["route_id"], ability=final["ability"])
-                finished.append(metrics)
-        actions = [info["expert_action"] for info in batch.infos]
-    return finished[:episodes]
+def demo_jobs(suite: str, episodes: int, seed: int) -> list[EpisodeJob]:
+    """``episodes`` jobs on routes spread evenly over ``suite`` (every ability of bench2drive), each with
+    its own seed derived from ``seed``."""
+    size = suite_size(suite)
+    return [EpisodeJob(suite, int(k * size / episodes) % size, derive_seed(seed, k)) for k in range(episodes)]
+
+
+def drive_expert_through_pool(pool: Pool, jobs: list[EpisodeJob]) -> list[EpisodeResult]:
+    """The privileged expert (its actions computed in the simulators) drives every job to its end."""
+    return EpisodeRunner(pool, ExpertPolicy(), policy_name="expert").run(jobs)
 
 
 @stage_main
@@ -74,11 +74,13 @@ def main(argv: list[str] | None = None) -> dict:
     config = parse_stage_args(SimDemoConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv)  # fails before work
 
     output = Path(config.output_dir)
-    owns_ray = connect(config.cluster)
+    jobs = demo_jobs(config.env.suite, config.episodes, config.seed)
+    pool_config = dataclasses.replace(config.pool, autoreset=False)  # the runner resets each env per job
+    owns_ray = config.pool.backend == "ray" and connect(config.cluster)
     started = time.perf_counter()
     try:
-        with SimulatorPool(config.pool, DriveEnvFactory(config.env), config.cluster.simulator_resource) as pool:
-            results = drive_expert_through_pool(pool, config.episodes, config.seed)
+        with build_pool(pool_config, DriveEnvFactory(config.env), config.cluster.simulator_resource) as pool:
+            results = drive_expert_through_pool(pool, jobs)
             placement = pool.placement()
     finally:
         if owns_ray:
@@ -98,7 +100,7 @@ def main(argv: list[str] | None = None) -> dict:
         "episodes": len(results),
         "wall_s": elapsed,
         "simulator_nodes": sorted(set(placement)),
-        "expert": aggregate(results),
+        "expert": summarize(results),
         "recording": {"path": str(output / "episode.gif"), "metrics": recorded},
         "config": to_dict(config),
     }

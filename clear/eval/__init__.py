@@ -1,4 +1,10 @@
-"""Closed-loop evaluation results and their one aggregation (table numbers, bootstrap CIs). No Ray here."""
+"""Evaluation: closed-loop results and their one aggregation (table numbers, bootstrap CIs). No Ray here.
+
+Modules beside the ones exported here (imported where used, they pull in torch / the env / matplotlib):
+``policies`` (the IL, finetuned and expert acting policies and their loader), ``tables`` (the paper's
+tables as Markdown / CSV), ``plots`` (PNG figures), ``open_loop`` (a VLA's L2 / collision rate on expert
+logs), ``qualitative`` (the plan-vs-corrected-waypoints video).
+"""
 
 from clear.eval.aggregate import (
     TABLE_METRICS,

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from clear.atomic import atomic_output
+
 RouteKey = tuple[str, int]  # (suite, route_id): the unit that aggregation averages seeds over
 IDENTITY_KEYS = ("suite", "route_id", "ability", "seed", "policy")
 NESTED_SEPARATOR = "."  # CSV column of a nested metric: "infractions.collision_vehicle"
@@ -130,7 +132,7 @@ def write_csv(path: str | Path, results: Iterable[EpisodeResult]) -> Path:
     rows = [result.to_row() for result in results]
     metric_columns = sorted({column for row in rows for column in row} - set(IDENTITY_KEYS))
     path = Path(path)
-    with path.open("w", newline="") as handle:
+    with atomic_output(path, suffix=".csv") as tmp, tmp.open("w", newline="") as handle:  # no partial file
         writer = csv.DictWriter(handle, fieldnames=[*IDENTITY_KEYS, *metric_columns], restval="")
         writer.writeheader()
         writer.writerows(rows)
