@@ -1,81 +1,203 @@
-"""The whole CLEAR pipeline as chained stages: prep -> pretrain -> finetune (-> evaluate, to come).
+"""The whole CLEAR pipeline as chained stages: prep -> pretrain -> finetune -> evaluate.
 
 Locally: ``python pipelines/full.py`` (embedded Ray, sqlite MLflow, tiny VLA, highway-env).
 On a cluster: ``ray job submit --working-dir . -- python pipelines/full.py --config <cluster.yaml>``
-with ``cluster.address=auto``. Each stage caches: prep reuses a dataset whose manifest matches its
-config; pretrain and finetune resume their Ray Train runs from the latest checkpoint.
+with ``cluster.address=auto``.
 
-    python pipelines/full.py [--config pipelines/configs/full.yaml] [key=value ...]
+MLflow: one parent run per pipeline (``full-<identity>``), each stage a nested child run. Stages hand
+over by path: a child run records its outputs as ``output.<name>`` tags and the next stage's input
+key is set from that tag (``Stage.inputs``). Each stage caches by identity
+(``clear/platform/stages.py``): a stage whose identity has verified outputs is reused, appearing as a
+child tagged ``reused=true``, ``reused_from=<the FINISHED run>``; ``--force STAGE`` reruns that stage
+(repeatable). A pipeline killed mid-stage and rerun reopens its parent run, reuses the finished stages
+and resumes the unfinished one from its checkpoint, in its own MLflow run. Everything the command
+line says is checked before any stage starts (config keys, ``--force`` names, the tracking server).
+
+    python pipelines/full.py [--config pipelines/configs/full.yaml] [--force STAGE ...] [key=value ...]
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import sys
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, ClassVar
 
-from clear.config import ConfigError, config_section, parse_stage_args, stage_main, validate_section
+from clear.atomic import write_json_atomic
+from clear.config import (
+    ConfigError,
+    StageInputError,
+    config_section,
+    parse_stage_command,
+    stage_main,
+    to_dict,
+    validate_section,
+)
+from clear.envs.drive_env import DriveEnvConfig
 from clear.platform import ClusterConfig, connect, shutdown
-from clear.platform.tracking import TrackingConfig
+from clear.platform.job_paths import check_stage_paths
+from clear.platform.stages import StageOptions, StageResult, StageRun, stage_identity
+from clear.platform.tracking import Tracker, TrackingConfig, probe_tracking
+from pipelines.evaluate import EvaluateConfig, run_evaluate
 from pipelines.finetune import FinetuneConfig, run_finetune
-from pipelines.prep import PrepConfig, PrepRecipe
-from pipelines.pretrain import CHECKPOINT_FILE, PretrainConfig, run_pretrain
+from pipelines.prep import PrepConfig, run_prep
+from pipelines.pretrain import PretrainConfig, run_pretrain
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "full.yaml"
+SUMMARY_FILE = "summary.json"
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One row of the pipeline: how to run the stage, and which of its keys earlier stages' outputs set."""
+
+    name: str  # also its section in FullConfig
+    run: Callable[[Any, StageOptions], StageResult]  # (its config section, options) -> its result
+    # (dotted) key -> (earlier stage, output name); the output name RUN_ID hands over that stage's MLflow run id
+    inputs: Mapping[str, tuple[str, str]] = field(default_factory=dict)
+
+
+RUN_ID = "run_id"  # Stage.inputs' name for "the MLflow run that made the earlier stage's outputs"
+
+
+def get_key(config: Any, dotted: str) -> Any:
+    """A (dotted) config key's value; a dict level (``evaluate.policies``) is indexed by name."""
+    for name in dotted.split("."):
+        config = config.get(name) if isinstance(config, dict) else getattr(config, name)
+    return config
+
+
+def set_key(config: Any, dotted: str, value: Any) -> None:
+    *parents, leaf = dotted.split(".")
+    for name in parents:
+        config = config[name] if isinstance(config, dict) else getattr(config, name)
+    if isinstance(config, dict):
+        config[leaf] = value
+    else:
+        setattr(config, leaf, value)
+
+
+def _prep(config: PrepConfig, options: StageOptions) -> StageResult:
+    recipe, _ = run_prep(config, options)
+    assert recipe.result is not None
+    return recipe.result
+
+
+def _pretrain(config: PretrainConfig, options: StageOptions) -> StageResult:
+    recipe, _ = run_pretrain(config, options)
+    assert recipe.result is not None
+    return recipe.result
+
+
+def _finetune(config: FinetuneConfig, options: StageOptions) -> StageResult:
+    recipe, _, _ = run_finetune(config, options)
+    assert recipe.result is not None
+    return recipe.result
+
+
+def _evaluate(config: EvaluateConfig, options: StageOptions) -> StageResult:
+    recipe, _ = run_evaluate(config, options)
+    assert recipe.result is not None
+    return recipe.result
+
+
+STAGES: tuple[Stage, ...] = (
+    Stage("prep", _prep),
+    Stage("pretrain", _pretrain, {"data_dir": ("prep", "dataset")}),
+    Stage("finetune", _finetune, {"pretrain_checkpoint": ("pretrain", "checkpoint")}),
+    Stage(
+        "evaluate",
+        _evaluate,
+        {
+            "policies.IL": ("pretrain", "checkpoint"),  # the IL row: the pretrained VLA's own plan
+            "policies.CLEAR": ("finetune", "checkpoint"),
+            "open_loop.data_dir": ("prep", "dataset"),  # held-out expert logs: its val split
+            "finetune_run_id": ("finetune", RUN_ID),  # the learning curve is read back from that run
+        },
+    ),
+)
+STAGE_NAMES = tuple(stage.name for stage in STAGES)
 
 
 @dataclass
 class FullConfig:
-    """Stage configs; the cluster and tracking settings are shared by all stages."""
+    """Stage configs; the runs folder, cluster and tracking settings are shared by all stages."""
 
+    runs_root: str = "runs"  # every stage's outputs go to <runs_root>/<stage>/<identity>/
     prep: PrepConfig = field(default_factory=PrepConfig)
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    # The wired input paths change with the earlier stages' identities, which the pipeline's own
+    # identity already holds (through their configs).
+    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = tuple(f"{s.name}.{key}" for s in STAGES for key in s.inputs)
 
     def validate(self) -> None:
-        # One cluster and one MLflow store for the whole pipeline; pretrain reads what prep wrote and
-        # finetune what pretrain wrote. A stage's own copy of a shared or wired key is refused, not
+        # One runs folder, one cluster and one MLflow store for the whole pipeline; each stage reads
+        # what the one before wrote. A stage's own copy of a shared or wired key is refused, not
         # silently replaced.
         validate_section("cluster", self.cluster)
         validate_section("tracking", self.tracking)
-        for stage in ("prep", "pretrain", "finetune"):
-            config = getattr(self, stage)
+        check_stage_paths(self)  # in a Ray job, relative outputs would land in Ray's temporary copy
+        self.runs_root = str(Path(self.runs_root).resolve())
+        for stage in STAGES:
+            config = getattr(self, stage.name)
             for name, shared in (("cluster", self.cluster), ("tracking", self.tracking)):
                 if hasattr(config, name) and getattr(config, name) is not shared:  # (validate runs twice)
-                    _refuse_stage_copy(f"{stage}.{name}", getattr(config, name), type(shared)(), f"{name}.")
+                    _refuse_stage_copy(f"{stage.name}.{name}", getattr(config, name), type(shared)(), f"{name}.")
                     setattr(config, name, shared)
-        validate_section("prep", self.prep)
-        _refuse_wired(
-            "pretrain.data_dir",
-            self.pretrain.data_dir,
-            PretrainConfig().data_dir,
-            self.prep.output_dir,
-            "prep.output_dir",
-        )
-        self.pretrain.data_dir = self.prep.output_dir
-        validate_section("pretrain", self.pretrain)
-        checkpoint = str(Path(self.pretrain.output_dir) / CHECKPOINT_FILE)
-        _refuse_wired(
-            "finetune.pretrain_checkpoint",
-            self.finetune.pretrain_checkpoint,
-            FinetuneConfig().pretrain_checkpoint,
-            checkpoint,
-            "pretrain.output_dir",
-        )
-        self.finetune.pretrain_checkpoint = checkpoint
+            if not _same_path(config.runs_root, type(config)().runs_root) and config.runs_root != self.runs_root:
+                raise ConfigError(
+                    f"config key '{stage.name}.runs_root': the pipeline's stages share one runs folder; "
+                    "set 'runs_root' instead"
+                )
+            config.runs_root = self.runs_root
+            for key, (source, output) in stage.inputs.items():
+                value, default = get_key(config, key), get_key(type(config)(), key)
+                if value is None or value == default or (output != RUN_ID and default and _same_path(value, default)):
+                    continue  # left as it is (or dropped: a null evaluate row), the pipeline sets it
+                raise ConfigError(
+                    f"config key '{stage.name}.{key}': the pipeline sets it from the {source} stage's "
+                    f"'{output}' output; change the {source} config instead, or run pipelines/"
+                    f"{stage.name}.py on its own to use another input"
+                )
         model = (self.pretrain.model.image_height, self.pretrain.model.image_width)
-        for stage in ("prep", "finetune"):  # prep renders the VLA's training images, finetune its RL inputs
-            env = getattr(self, stage).env
+        for name in ("prep", "finetune"):  # prep renders the VLA's training images, finetune its RL inputs
+            env = getattr(self, name).env
             if (env.image_height, env.image_width) != model:
                 raise ConfigError(
-                    f"config key '{stage}.env.image_height/width': {(env.image_height, env.image_width)} "
+                    f"config key '{name}.env.image_height/width': {(env.image_height, env.image_width)} "
                     f"differs from the VLA's pretrain.model {model}"
                 )
-        validate_section("finetune", self.finetune)
+        self._wire_evaluate_env()
+        for stage in STAGES:
+            validate_section(stage.name, getattr(self, stage.name))
+
+    def _wire_evaluate_env(self) -> None:
+        """evaluate drives the finetuned policy in the env it learned in (its checkpoint refuses any other):
+        left at its defaults, ``evaluate.env`` is finetune's; set, it must agree on the driving settings."""
+        from clear.models.policy_checkpoint import DRIVING_SETTINGS
+
+        if self.evaluate.env == DriveEnvConfig():
+            self.evaluate.env = copy.deepcopy(self.finetune.env)
+            return
+        for key in DRIVING_SETTINGS:
+            if key != "action_space" and getattr(self.evaluate.env, key) != getattr(self.finetune.env, key):
+                raise ConfigError(
+                    f"config key 'evaluate.env.{key}': {getattr(self.evaluate.env, key)!r} differs from "
+                    f"finetune.env.{key} {getattr(self.finetune.env, key)!r}; the finetuned policy only drives "
+                    "the env it learned in (leave evaluate.env unset to use finetune's)"
+                )
+
+
+def _same_path(a: str, b: str) -> bool:
+    return Path(a).resolve() == Path(b).resolve()
 
 
 def _refuse_stage_copy(key: str, own: object, default: object, shared_prefix: str) -> None:
@@ -88,43 +210,133 @@ def _refuse_stage_copy(key: str, own: object, default: object, shared_prefix: st
             )
 
 
-def _refuse_wired(key: str, value: str, default: str, wired: str, source: str) -> None:
-    """A key the pipeline wires from another stage's output may be left at its default, nothing else."""
-    if value not in (default, wired):
-        raise ConfigError(f"config key '{key}': the pipeline sets it from '{source}'; set that instead")
+def add_force_argument(parser: Any) -> None:
+    """The pipeline's ``--force STAGE`` (repeatable), checked by ``check_forced``."""
+    parser.add_argument(
+        "--force",
+        action="append",
+        default=[],
+        metavar="STAGE",
+        help=f"rerun this stage even if a verified result exists (repeatable; one of {', '.join(STAGE_NAMES)})",
+    )
+
+
+def check_forced(names: Sequence[str]) -> tuple[str, ...]:
+    """The ``--force`` names, each a stage of ``STAGES`` (a ``ConfigError`` listing them otherwise)."""
+    for name in names:
+        if name not in STAGE_NAMES:
+            raise ConfigError(f"--force {name!r}: not a stage of this pipeline (stages: {', '.join(STAGE_NAMES)})")
+    return tuple(dict.fromkeys(names))
+
+
+def handed_over(tracker: Tracker, result: StageResult, output: str) -> str:
+    """The path a finished stage recorded on its MLflow run for ``output`` (what the next stage reads)."""
+    tags = tracker.tags(result.mlflow_run_id)
+    path = tags.get(f"output.{output}")
+    if path is None or not Path(path).exists():
+        raise StageInputError(
+            f"{result.stage} run {result.mlflow_run_id} records output {output!r} as {path!r}, which does "
+            f"not exist: rerun with --force {result.stage}"
+        )
+    return path
+
+
+def run_stage_list(
+    config: Any, stages: Sequence[Stage], forced: Sequence[str], parent_run_id: str
+) -> dict[str, StageResult]:
+    """``stages`` in order, nested under ``parent_run_id``; each one's inputs are set from the outputs
+    recorded on the runs of the earlier stages in the list. ``config`` holds a section per stage."""
+    tracker = Tracker(config.tracking)
+    results: dict[str, StageResult] = {}
+    for stage in stages:
+        section = getattr(config, stage.name)
+        for key, (source, output) in stage.inputs.items():
+            if source not in results:
+                raise ValueError(f"stage {stage.name} reads {source}'s output, but {source} is not run before it")
+            *parents, leaf = key.split(".")
+            holder = get_key(section, ".".join(parents)) if parents else section
+            if isinstance(holder, dict) and leaf not in holder:
+                continue  # a row the user dropped (evaluate.policies.IL=null)
+            value = (
+                results[source].producer_run_id if output == RUN_ID else handed_over(tracker, results[source], output)
+            )
+            set_key(section, key, value)
+        options = StageOptions(force=stage.name in forced, parent_run_id=parent_run_id)
+        with config_section(stage.name):  # a stage's own config errors name their key under its section
+            results[stage.name] = stage.run(section, options)
+    return results
+
+
+def run_stages(config: FullConfig, forced: tuple[str, ...], parent_run_id: str, tracker: Tracker) -> dict[str, Any]:
+    """Every stage of the pipeline; the summary: each stage's run, identity, folder, outputs, metrics."""
+    results = run_stage_list(config, STAGES, forced, parent_run_id)
+    stages = {}
+    for name, result in results.items():
+        stages[name] = {
+            "mlflow_run_id": result.mlflow_run_id,
+            "reused_from": result.reused_from,
+            "identity": result.identity,
+            "folder": str(result.folder),
+            "outputs": {key: str(path) for key, path in result.outputs.items()},
+            "metrics": _latest_metrics(tracker, result.producer_run_id),
+        }
+    return {"mlflow_uri": tracker.uri, "parent_run_id": parent_run_id, "forced": list(forced), "stages": stages}
+
+
+def _latest_metrics(tracker: Tracker, run_id: str) -> dict[str, float]:
+    """Each metric's latest value on the run that made a stage's outputs ({} if this store lacks it)."""
+    from mlflow.exceptions import MlflowException
+
+    try:
+        return dict(tracker.client.get_run(run_id).data.metrics)
+    except MlflowException:
+        return {}
 
 
 @stage_main
 def main(argv: list[str] | None = None) -> dict:
-    # Every stage's config is validated here, before any stage starts.
-    config = parse_stage_args(FullConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv)
-    owns_ray = connect(config.cluster)
-    try:  # a stage's own config errors (raised at its setup) name their key under the stage's section
-        with config_section("prep"):
-            prep = PrepRecipe(config.prep)
-            prep.setup()
-            manifest = prep.run()
-        with config_section("pretrain"):
-            pretrain, checkpoint = run_pretrain(config.pretrain)
-        with config_section("finetune"):
-            finetune, finetuned, metrics = run_finetune(config.finetune)
+    # Every stage's config, the --force names and the tracking server are checked before any stage starts.
+    config, args = parse_stage_command(FullConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv, add_force_argument)
+    forced = check_forced(args.force)
+    probe_tracking(config.tracking)
+    tracker = Tracker(config.tracking)
+    # The pipeline's own folder holds its lock and parent run: a killed pipeline rerun with the same
+    # config reopens its parent; after a finished one, a rerun is a new parent run (reuse=False).
+    pipeline = StageRun(config.runs_root, "full", stage_identity("full", config, {}), tracker, reuse=False)
+    owns_ray = False
+    status = "FAILED"
+    try:
+        pipeline.open(to_dict(config), {"forced": ",".join(forced) or "none"})  # refuses a running twin first
+        owns_ray = connect(config.cluster)
+        summary = run_stages(config, forced, tracker.active_run_id, tracker)
+        tracker.set_tags({f"{name}.mlflow_run_id": s["mlflow_run_id"] for name, s in summary["stages"].items()})
+        pipeline.complete({"summary": write_json_atomic(pipeline.folder / SUMMARY_FILE, summary)})
+        status = "FINISHED"
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
     finally:
+        pipeline.close(status)
         if owns_ray:
             shutdown()
-    summary = {
-        "dataset": str(prep.root),
-        "samples": manifest["samples"],
-        "splits": manifest["splits"],
-        "pretrain_checkpoint": str(checkpoint),
-        "pretrain_mlflow_run": pretrain.tracker.run_id,
-        "finetuned_checkpoint": str(finetuned),
-        "finetune_mlflow_run": finetune.tracker.run_id,
-        "finetune_samples": int(metrics.get("samples", 0)),
-        "finetune_last_update": {k: metrics[k] for k in sorted(metrics) if k.startswith("episode/")},
-        "mlflow_uri": pretrain.tracker.uri,
-    }
     print(json.dumps(summary, indent=2))
+    print_verdict(summary, config.tracking.experiment)
     return summary
+
+
+def print_verdict(summary: dict[str, Any], experiment: str) -> None:
+    """The evaluation table (IL vs CLEAR vs expert on both suites) and where to see it in the MLflow UI."""
+    evaluate = summary["stages"].get("evaluate")
+    if evaluate is None:
+        return
+    print("\n" + Path(evaluate["outputs"]["closed_loop_md"]).read_text())
+    uri = summary["mlflow_uri"]
+    ui = f"mlflow ui --backend-store-uri {uri}" if not uri.startswith("http") else uri
+    print(
+        f"MLflow: {ui} (binds 127.0.0.1:5000), experiment '{experiment}' -> runs table "
+        f"(/#/experiments/<id>/runs), parent run {summary['parent_run_id']}; the tables, plots and video are "
+        f"artifacts of the evaluate run {evaluate['mlflow_run_id']} (also in {evaluate['folder']})"
+    )
 
 
 if __name__ == "__main__":

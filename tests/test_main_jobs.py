@@ -45,8 +45,17 @@ def test_sim_demo_rejects_a_bad_key_before_starting_ray(tmp_path):
     assert "Started a local Ray instance" not in proc.stderr
 
 
+# One bench2drive route, one seed, the video on it: every evaluate output at the smallest size.
+TINY_EVALUATE = (
+    "evaluate.suites=[bench2drive]",
+    "evaluate.route_limit=1",
+    "evaluate.seeds=1",
+    "evaluate.video.routes=[{suite: bench2drive, route_id: 0}]",
+)
+
+
 def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tmp_path):
-    # The default output paths and MLflow store are relative (as in `make run`): Ray tasks and Ray
+    # The default runs folder and MLflow store are relative (as in `make run`): Ray tasks and Ray
     # Train workers run elsewhere, so this checks they all land under the job's working directory.
     proc = subprocess.run(
         [
@@ -58,6 +67,7 @@ def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tmp_path):
             "finetune.total_samples=128",
             "finetune.ppo.total_batch=64",
             "finetune.ppo.minibatch=16",
+            *TINY_EVALUATE,
         ],
         cwd=tmp_path,
         capture_output=True,
@@ -66,13 +76,25 @@ def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tmp_path):
         env={**__import__("os").environ, "RAY_AUTH_MODE": "disabled", "SDL_VIDEODRIVER": "dummy"},
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    summary = json.loads(proc.stdout[proc.stdout.index("{") :])
-    assert Path(summary["pretrain_checkpoint"]) == tmp_path / "runs" / "pretrain" / "vla.pt"
-    assert Path(summary["pretrain_checkpoint"]).is_file()
-    assert (tmp_path / "runs" / "data" / "manifest.json").is_file() and (tmp_path / "mlflow.db").is_file()
-    assert summary["splits"]["train"]["samples"] > 0 and summary["splits"]["val"]["samples"] > 0
-    assert Path(summary["finetuned_checkpoint"]) == tmp_path / "runs" / "finetune" / "finetuned.pt"
-    assert summary["finetune_samples"] == 128
+    summary, _ = json.JSONDecoder().raw_decode(proc.stdout[proc.stdout.index("{") :])
+    stages, runs = summary["stages"], tmp_path / "runs"
+    for name, output in (("prep", ""), ("pretrain", "vla.pt"), ("finetune", "finetuned.pt")):
+        folder = runs / name / stages[name]["identity"]
+        assert Path(stages[name]["folder"]) == folder and (folder / "complete.json").is_file()
+        assert (runs / name / "latest").resolve() == folder  # the documented pointer to the last run
+        assert stages[name]["reused_from"] is None  # a first run makes everything
+        if output:
+            assert Path(next(iter(stages[name]["outputs"].values()))) == folder / output
+            assert (folder / output).is_file()
+    assert (runs / "prep" / "latest" / "manifest.json").is_file() and (tmp_path / "mlflow.db").is_file()
+    assert stages["prep"]["metrics"]["train_samples"] > 0 and stages["prep"]["metrics"]["val_samples"] > 0
+    assert stages["finetune"]["metrics"]["samples"] == 128
+    # evaluate: the IL row from pretrain's checkpoint, CLEAR from finetune's, the learning curve from its run
+    evaluate = json.loads((runs / "evaluate" / "latest" / "summary.json").read_text())
+    assert set(evaluate["closed_loop"]) == {"IL", "CLEAR", "expert"}
+    assert evaluate["modes"]["IL"] != evaluate["modes"]["CLEAR"]
+    assert Path(evaluate["artifacts"]["learning_curve_png"]).is_file()
+    assert "| IL" in proc.stdout and "| CLEAR" in proc.stdout and "mlflow ui --backend-store-uri" in proc.stdout
 
 
 def test_full_pipeline_validates_every_stage_before_work(tmp_path):

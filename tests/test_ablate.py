@@ -1,0 +1,132 @@
+"""pipelines/ablate.py's arms and config checks, and the ablation tables (clear/eval/ablation.py).
+
+The whole ablation, run as a Ray job against an MLflow server, is tests/test_services.py's one job."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from clear.config import ConfigError, load_config
+from clear.eval.ablation import ablation_markdown, arm_differences, arm_rows, pooled
+from clear.eval.aggregate import summarize
+from clear.eval.results import EpisodeResult
+from pipelines.ablate import DEFAULT_CONFIG, AblateConfig, ArmRun, arm_finetune_config, arms_of, baseline_arm, main
+
+
+def _config(*overrides: str) -> AblateConfig:
+    return load_config(AblateConfig, DEFAULT_CONFIG, list(overrides))
+
+
+def test_action_space_arms_share_one_budget_and_differ_only_in_the_action_space():
+    config = _config("finetune.total_samples=1000", "ablation.scale=2.0")
+    arms = arms_of("action_space", config)
+    assert [a.name for a in arms] == ["waypoint", "control"] and baseline_arm("action_space", arms) == "control"
+    assert {a.finetune["total_samples"] for a in arms} == {2000}
+    finetune = arm_finetune_config(config, arms[1], seed=1, pretrain_checkpoint="/x/vla.pt")
+    assert finetune.policy.action_space == "control" and finetune.env.action_space == "control"
+    assert finetune.seed == 1 and finetune.total_samples == 2000
+    assert config.finetune.policy.action_space == "waypoint"  # the shared config is not changed
+
+
+def test_scaling_ladder_keeps_the_papers_ratio_and_states_updates():
+    config = _config("ablation.scale=0.5")
+    arms = arms_of("scaling", config)
+    samples = [a.columns["samples"] for a in arms]
+    assert samples == [1024, 4096, 10240] and samples[1] / samples[0] == 4 and samples[2] / samples[0] == 10
+    assert [a.columns["updates"] for a in arms] == [4, 8, 10]
+    assert arms[2].finetune["ppo.total_batch"] == 1024 and baseline_arm("scaling", arms) == "10M"
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("ablation.seeds=0", "ablation.seeds"),
+        ("ablation.scale=0", "ablation.scale"),
+        ("ablation.action_spaces=[waypoint]", "ablation.action_spaces"),
+        ("ablation.action_spaces=[waypoint,steer]", "ablation.action_spaces"),
+        ("ablation.ladder=[{name: a}]", "ablation.ladder"),
+        ("ablation.ladder=[{name: a},{name: b, total_batch: 0}]", "ablation.ladder.1.total_batch"),
+    ],
+)
+def test_bad_ablation_config_names_the_key(override, key):
+    with pytest.raises(ConfigError, match=f"config key '{key}"):
+        _config(override)
+
+
+def test_an_arm_the_finetune_stage_refuses_is_an_error_before_any_work(tmp_path, capsys):
+    # A ladder batch of 30 does not split over the 4 envs: the arm is refused before any stage starts.
+    with pytest.raises(SystemExit) as exit_info:
+        main(
+            [
+                "scaling",
+                "ablation.ladder=[{name: 10M, total_batch: 30, minibatch: 10},{name: 40M}]",
+                f"runs_root={tmp_path / 'runs'}",
+            ]
+        )
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "ablation arm '10M'" in err[0] and "ppo.total_batch" in err[0]
+    assert not (tmp_path / "runs").exists()
+
+
+def test_unknown_ablation_is_refused(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["dropout"])
+    assert exit_info.value.code == 2 and "invalid choice: 'dropout'" in capsys.readouterr().err
+
+
+def _episodes(policy: str, ds_by_route: dict[int, float], seeds=(7, 8)) -> tuple[EpisodeResult, ...]:
+    out = []
+    for route, ds in ds_by_route.items():
+        for seed in seeds:
+            metrics = {
+                "driving_score": ds + seed - 7.5,  # the two evaluation seeds average to ds
+                "success": ds > 50,
+                "route_completion": min(100.0, ds + 10),
+                "driving_score_lb20": ds,
+                "efficiency": 50.0,
+                "comfort": 50.0,
+                "distance": 400.0,
+                "infractions": {"collision_vehicle": 0},
+            }
+            out.append(EpisodeResult("bench2drive", route, "merging", seed, policy, metrics))
+    return tuple(out)
+
+
+def _runs() -> list[ArmRun]:
+    return [
+        ArmRun("waypoint", 0, _episodes("waypoint", {0: 60.0, 1: 40.0}), {"samples": 100}),
+        ArmRun("waypoint", 1, _episodes("waypoint", {0: 70.0, 1: 50.0}), {"samples": 100}),
+        ArmRun("control", 0, _episodes("control", {0: 30.0, 1: 20.0}), {"samples": 100}),
+        ArmRun("control", 1, _episodes("control", {0: 40.0, 1: 30.0}), {"samples": 100}),
+    ]
+
+
+def test_arm_rows_report_training_seeds_as_spread_and_references_beside():
+    reference = summarize(_episodes("IL", {0: 10.0, 1: 20.0}))
+    rows = arm_rows(_runs(), ["bench2drive"], {"IL": {"bench2drive": reference}})
+    waypoint, control, il = rows
+    assert waypoint["row"] == "waypoint" and waypoint["training_seeds"] == 2 and waypoint["samples"] == 100
+    assert waypoint["driving_score_mean"] == pytest.approx(55.0)  # seed means 50 and 60
+    assert waypoint["driving_score_std"] == pytest.approx(math.sqrt(50.0))  # sample std of (50, 60)
+    assert (waypoint["driving_score_min"], waypoint["driving_score_max"]) == (50.0, 60.0)
+    assert control["driving_score_mean"] == pytest.approx(30.0)
+    assert il["row"] == "IL" and il["training_seeds"] == 0 and il["driving_score_mean"] == pytest.approx(15.0)
+    assert math.isnan(il["driving_score_std"])
+    table = ablation_markdown("RL action space", rows, [], ["samples"])
+    assert "| waypoint | 100 | 2 | 55.0 ± 7.1" in table and "| IL |  | - | 15.0" in table
+
+
+def test_arm_difference_is_paired_over_routes_with_every_training_seed_pooled():
+    runs = _runs()
+    differences = arm_differences(runs, "control", ["bench2drive"])
+    ds = next(d for d in differences if d["metric"] == "driving_score")
+    # Route 0: waypoint (60+70)/2 - control (30+40)/2 = 30; route 1: 45 - 25 = 20; mean 25.
+    assert ds["arm"] == "waypoint" and ds["difference"] == pytest.approx(25.0) and ds["routes"] == 2
+    assert 20.0 <= ds["ci_low"] <= ds["ci_high"] <= 30.0
+    pooled_results = pooled([r for r in runs if r.arm == "waypoint"], "bench2drive")
+    assert len({(r.route_id, r.seed) for r in pooled_results}) == 8  # 2 training x 2 eval seeds x 2 routes
+    with pytest.raises(ValueError, match="baseline arm 'random'"):
+        arm_differences(runs, "random", ["bench2drive"])
