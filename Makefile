@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 # CPU torch first, pinned, so no multi-GB CUDA build is pulled in as a dependency.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: install run demo test lint bench clean
+.PHONY: install chromium run demo test lint bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,13 +24,20 @@ run: install
 demo: install
 	SDL_VIDEODRIVER=dummy $(PY) pipelines/sim_demo.py $(ARGS)
 
-test: install
+# Headless Chromium (Debian's package) for the MLflow UI check in tests/test_services.py; browser
+# downloads are not possible here. apt-get update only when the package lists do not know chromium.
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  apt-cache show chromium >/dev/null 2>&1 || apt-get update -qq >/dev/null; \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium fonts-liberation >/dev/null; }
+
+test: install chromium
 	SDL_VIDEODRIVER=dummy $(PY) -m pytest -q $(ARGS)
 
 # Lint, format check and type check; .ci/run runs it beside the tests.
 lint: install
-	$(PY) -m ruff check clear pipelines benchmarks tests
-	$(PY) -m ruff format --check clear pipelines benchmarks tests
+	$(PY) -m ruff check clear pipelines benchmarks tests scripts
+	$(PY) -m ruff format --check clear pipelines benchmarks tests scripts
 	$(PY) -m mypy
 
 bench: install
