@@ -37,7 +37,9 @@ from clear.platform.preemption import PreemptionConfig
 from clear.platform.sim_pool import SimPoolConfig
 from clear.platform.tracking import TrackingConfig
 from clear.rl.ppo import PPOConfig
-from pipelines import finetune, full, prep, pretrain, sim_demo
+from pipelines import ablate, evaluate, finetune, full, prep, pretrain, sim_demo
+from pipelines.ablate import AblateConfig, AblationConfig
+from pipelines.evaluate import EvaluateConfig, OpenLoopConfig, VideoConfig
 from pipelines.finetune import FinetuneConfig
 from pipelines.full import FullConfig
 from pipelines.prep import PrepConfig
@@ -50,6 +52,8 @@ STAGES = {
     "pretrain": (PretrainConfig, pretrain),
     "finetune": (FinetuneConfig, finetune),
     "full": (FullConfig, full),
+    "evaluate": (EvaluateConfig, evaluate),
+    "ablate": (AblateConfig, ablate),
     "sim_demo": (SimDemoConfig, sim_demo),
 }
 
@@ -69,9 +73,13 @@ BAD_VALUE: dict[type, tuple[str, str]] = {
     PreemptionConfig: ("threshold", "1.5"),
     ClusterConfig: ("num_cpus", "0"),
     TrackingConfig: ("experiment", "' '"),
+    EvaluateConfig: ("seeds", "0"),
+    OpenLoopConfig: ("batch_size", "0"),
+    VideoConfig: ("scale", "0"),
+    AblationConfig: ("seeds", "0"),
 }
 # Sections that have no value a validator checks (an unknown key in them still fails by its full name).
-UNVALIDATED = {FullConfig, ControllerConfig, RewardConfig}
+UNVALIDATED = {FullConfig, AblateConfig, ControllerConfig, RewardConfig}
 
 
 def sections(schema: type, prefix: str = "") -> typing.Iterator[tuple[str, type]]:
