@@ -32,7 +32,7 @@ chromium:
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium fonts-liberation >/dev/null; }
 
 test: install chromium
-	SDL_VIDEODRIVER=dummy $(PY) -m pytest -q $(ARGS)
+	SDL_VIDEODRIVER=dummy $(PY) -m pytest -q --durations=25 $(ARGS)
 
 # Lint, format check and type check; .ci/run runs it beside the tests.
 lint: install

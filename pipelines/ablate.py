@@ -186,9 +186,13 @@ def arm_finetune_config(config: AblateConfig, arm: Arm, seed: int, pretrain_chec
     return finetune
 
 
-def arm_evaluate_config(config: AblateConfig, label: str, policies: dict[str, str | None], finetune_run_id: str | None):
-    """The evaluate config of one row set: the pipeline's evaluate settings, these policies, no video."""
+def arm_evaluate_config(
+    config: AblateConfig, policies: dict[str, str | None], finetune_run_id: str | None, dataset: str
+) -> Any:
+    """The evaluate config of one row set: the pipeline's evaluate settings, these policies, the shared
+    prep dataset for the open-loop rows, no video."""
     evaluate = copy.deepcopy(config.evaluate)
+    evaluate.open_loop.data_dir = dataset
     evaluate.cluster, evaluate.tracking = config.cluster, config.tracking
     evaluate.policies = dict(policies)
     evaluate.baseline = "IL" if "IL" in policies else None
@@ -229,16 +233,17 @@ def run_ablation(ablation: str, config: AblateConfig, forced: tuple[str, ...]) -
         owns_ray = connect(config.cluster)
         shared = run_stage_list(config, [s for s in STAGES if s.name in ("prep", "pretrain")], forced, parent_id)
         vla = str(shared["pretrain"].outputs["checkpoint"])
+        dataset = str(shared["prep"].outputs["dataset"])
         references: dict[str, Any] = {}
         if config.ablation.references:
-            ref_config = arm_evaluate_config(config, "references", {"IL": vla, "expert": EXPERT}, None)
+            ref_config = arm_evaluate_config(config, {"IL": vla, "expert": EXPERT}, None, dataset)
             _, ref_summary = run_evaluate(ref_config, StageOptions("evaluate" in forced, parent_id))
             references = ref_summary["closed_loop"]
         children = Tracker(config.tracking)  # the (arm, seed) runs; ``tracker`` stays on the parent
         runs = []
         for arm in arms:
             for seed in range(config.ablation.seeds):
-                runs.append(_run_arm_seed(config, ablation, arm, seed, vla, forced, parent_id, children))
+                runs.append(_run_arm_seed(config, ablation, arm, seed, vla, dataset, forced, parent_id, children))
         suites = list(config.evaluate.suites)
         rows = arm_rows(runs, suites, references)
         differences = arm_differences(runs, baseline_arm(ablation, arms), suites)
@@ -290,6 +295,7 @@ def _run_arm_seed(
     arm: Arm,
     seed: int,
     vla: str,
+    dataset: str,
     forced: tuple[str, ...],
     parent_id: str,
     tracker: Tracker,
@@ -301,7 +307,7 @@ def _run_arm_seed(
         finetune = arm_finetune_config(config, arm, seed, vla)
         recipe, finetuned, _ = run_finetune(finetune, StageOptions("finetune" in forced, child_id))
         assert recipe.result is not None
-        evaluate = arm_evaluate_config(config, arm.name, {arm.name: str(finetuned)}, recipe.result.producer_run_id)
+        evaluate = arm_evaluate_config(config, {arm.name: str(finetuned)}, recipe.result.producer_run_id, dataset)
         _, summary = run_evaluate(evaluate, StageOptions("evaluate" in forced, child_id))
         results = tuple(read_csv(summary["artifacts"]["results"]))
         metrics = {"samples": float(arm.columns["samples"])}

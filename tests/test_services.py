@@ -155,7 +155,7 @@ def kill_leftovers(mark: str) -> None:
             pass
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def services(tmp_path_factory) -> Iterator[Services]:
     tmp = tmp_path_factory.mktemp("services")
     # Ray's unix sockets live under --temp-dir and must stay below ~107 characters: a short folder.
@@ -462,7 +462,7 @@ def submit_refused(services: Services, overrides: list[str], timeout: float = 24
     try:
         services.ray(
             *("job", "submit", "--address", services.dashboard, "--working-dir", ".", "--submission-id", job_id),
-            *("--", "python", "pipelines/full.py", *overrides),
+            *("--", "python", "pipelines/ablate.py", "action_space", *overrides),
             timeout=timeout,
         )
     except subprocess.TimeoutExpired:
@@ -477,9 +477,9 @@ def submit_refused(services: Services, overrides: list[str], timeout: float = 24
 def test_a_job_with_relative_paths_is_refused_with_one_line(services, tmp_path):
     services.require_job()
     logs = submit_refused(services, relative_job_overrides(services.mlflow_uri))
-    assert re.search(r"full\.py: config error: config key '[a-z_.]+': relative path '[^']+' in a Ray job", logs), logs[
-        -3000:
-    ]
+    assert re.search(r"ablate\.py: config error: config key '[a-z_.]+': relative path '[^']+' in a Ray job", logs), (
+        logs[-3000:]
+    )
     assert "Traceback" not in logs
     logs = submit_refused(services, relative_store_overrides(tmp_path / "out"))
     assert "config error: config key 'tracking.tracking_uri': 'sqlite:///mlflow.db' is a file relative" in logs

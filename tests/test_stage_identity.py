@@ -356,6 +356,17 @@ def test_a_run_of_an_identity_another_process_runs_is_refused_on_the_command_lin
 
 
 # -- full.py ----------------------------------------------------------------------------------------------------
+# The evaluate stage at its smallest: IL and CLEAR on one bench2drive route, one seed, nothing else.
+TINY_EVALUATE = (
+    "evaluate.suites=[bench2drive]",
+    "evaluate.route_limit=1",
+    "evaluate.seeds=1",
+    "evaluate.policies.expert=null",
+    "evaluate.video.routes=[]",
+    "evaluate.open_loop.enabled=false",
+)
+
+
 def _full(root: Path, *extra: str) -> dict:
     return full.main(
         [
@@ -367,6 +378,7 @@ def _full(root: Path, *extra: str) -> dict:
             "finetune.ppo.total_batch=64",
             "finetune.ppo.minibatch=16",
             "finetune.checkpoint_every=1",
+            *TINY_EVALUATE,
             *extra,
         ]
     )
@@ -423,7 +435,12 @@ def test_full_nests_its_stages_reuses_them_and_reruns_one_when_forced(workspace)
     children = client.search_runs(
         [client.get_run(parent).info.experiment_id], f"tags.`{PARENT_TAG}` = '{forced['parent_run_id']}'"
     )
-    assert sorted(r.data.tags["stage"] for r in children) == ["finetune", "prep", "pretrain"]  # no duplicates
+    assert sorted(r.data.tags["stage"] for r in children) == [
+        "evaluate",
+        "finetune",
+        "prep",
+        "pretrain",
+    ]  # no duplicates
 
 
 # -- bad input: one line, exit 2, before any stage starts ----------------------------------------------------
@@ -438,7 +455,7 @@ def _free_port() -> int:
     [
         (
             ["--force", "pretrian"],
-            "--force 'pretrian': not a stage of this pipeline (stages: prep, pretrain, finetune)",
+            "--force 'pretrian': not a stage of this pipeline (stages: prep, pretrain, finetune, evaluate)",
         ),
         (["pretrain.no_such_key=1"], "config key 'pretrain.no_such_key'"),
         (["finetune.pretrain_checkpoint=/nowhere/vla.pt"], "config key 'finetune.pretrain_checkpoint'"),
