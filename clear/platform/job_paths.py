@@ -117,7 +117,7 @@ def check_stage_paths(config: Any, prefix: str = "") -> None:
     """``check_job_paths`` for a stage config's outputs: ``runs_root`` and, with a sqlite store, the
     artifact root (a tracking server keeps artifacts itself). Call it before the paths are resolved."""
     tracking = config.tracking
-    paths = {f"{prefix}runs_root": config.runs_root}
-    if str(tracking.tracking_uri).startswith("sqlite:"):
-        paths[f"{prefix}tracking.artifact_root"] = tracking.artifact_root
-    check_job_paths(paths, tracking.tracking_uri, tracking_key=f"{prefix}tracking.tracking_uri")
+    key = f"{prefix}tracking.tracking_uri"
+    check_job_paths({f"{prefix}runs_root": config.runs_root}, tracking.tracking_uri, tracking_key=key)
+    if str(tracking.tracking_uri).startswith("sqlite:"):  # (checked after the store itself, which names the fix)
+        check_job_paths({f"{prefix}tracking.artifact_root": tracking.artifact_root}, tracking.tracking_uri)
