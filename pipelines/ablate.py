@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import json
+import logging
 import math
 import sys
 from collections.abc import Mapping
@@ -222,6 +223,8 @@ def run_ablation(ablation: str, config: AblateConfig, forced: tuple[str, ...]) -
         for seed in range(config.ablation.seeds):
             arm_finetune_config(config, arm, seed, config.finetune.pretrain_checkpoint)
     probe_tracking(config.tracking)
+    # Validated: from here on the stages log their progress (episodes done / total, ETA) at INFO.
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     tracker = Tracker(config.tracking)
     parent = StageRun(
         config.runs_root, f"ablate-{ablation}", stage_identity(f"ablate-{ablation}", config, {}), tracker, reuse=False

@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import logging
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -299,6 +300,8 @@ def main(argv: list[str] | None = None) -> dict:
     config, args = parse_stage_command(FullConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv, add_force_argument)
     forced = check_forced(args.force)
     probe_tracking(config.tracking)
+    # Validated: from here on the stages log their progress (episodes done / total, ETA) at INFO.
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     tracker = Tracker(config.tracking)
     # The pipeline's own folder holds its lock and parent run: a killed pipeline rerun with the same
     # config reopens its parent; after a finished one, a rerun is a new parent run (reuse=False).
