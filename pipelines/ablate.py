@@ -50,7 +50,7 @@ from clear.platform.stages import StageOptions, StageRun, stage_identity
 from clear.platform.tracking import PARENT_TAG, Tracker, probe_tracking
 from pipelines.evaluate import run_evaluate
 from pipelines.finetune import run_finetune
-from pipelines.full import STAGES, FullConfig, add_force_argument, check_forced, run_stage_list
+from pipelines.full import STAGES, FullConfig, add_force_argument, check_forced, run_stage_list, set_key
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "ablate.yaml"
 ABLATIONS = ("action_space", "scaling")
@@ -165,19 +165,12 @@ def baseline_arm(ablation: str, arms: list[Arm]) -> str:
     return "control" if ablation == "action_space" and "control" in [a.name for a in arms] else arms[0].name
 
 
-def _set(config: Any, dotted: str, value: Any) -> None:
-    *parents, leaf = dotted.split(".")
-    for name in parents:
-        config = getattr(config, name)
-    setattr(config, leaf, value)
-
-
 def arm_finetune_config(config: AblateConfig, arm: Arm, seed: int, pretrain_checkpoint: str) -> Any:
     """The finetune config of one (arm, training seed), validated (errors name the arm and seed)."""
     finetune = copy.deepcopy(config.finetune)
     finetune.cluster, finetune.tracking = config.cluster, config.tracking
     for key, value in arm.finetune.items():
-        _set(finetune, key, value)
+        set_key(finetune, key, value)
     finetune.seed = seed
     finetune.pretrain_checkpoint = pretrain_checkpoint
     try:
