@@ -46,6 +46,7 @@ from clear.platform.job_paths import check_stage_paths
 from clear.platform.learner_group import export_checkpoint_file, fit_learner_group
 from clear.platform.preemption import PreemptionConfig
 from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
+from clear.platform.stepper import CollectionConfig
 from clear.platform.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 from clear.rl.ppo import PPOConfig
 
@@ -74,7 +75,9 @@ class FinetuneConfig:
     cpus_per_learner: float = 1.0
     max_failures: int = 1  # learner failures Ray Train recovers from (restores the latest checkpoint)
     checkpoint_every: int = 4  # updates between checkpoints (the last update always checkpoints)
-    rollout_groups: int = 2  # env groups per learner that alternate (double-buffered sampling)
+    rollout_groups: int = 2  # collection.mode=sync: lanes of env groups per learner that alternate (double-buffered)
+    # How the learner steps its simulators: "sync" lanes, or "completion" (act on whichever envs are ready).
+    collection: CollectionConfig = field(default_factory=CollectionConfig)
     seed: int = 0
     # lr 1e-3 at this small batch: over 41k local samples it lifted DS 22 -> 39 where 3e-4 gave 22 -> 28.
     ppo: PPOConfig = field(default_factory=lambda: PPOConfig(total_batch=512, minibatch=128, lr=1e-3))
@@ -128,6 +131,7 @@ class FinetuneConfig:
         validate_section("env", self.env)
         validate_section("simulators", self.simulators)
         validate_section("preemption", self.preemption)
+        validate_section("collection", self.collection)
         validate_section("cluster", self.cluster)
         validate_section("tracking", self.tracking)
         validate_section("ppo", self.ppo, self.num_learners)
@@ -285,7 +289,9 @@ def train_loop_per_worker(loop_config: dict) -> None:
         dist.broadcast(attempt, src=0)
 
     try:
-        sampler = RolloutSampler(pool, policy, cfg.rollout_steps, cfg.rollout_groups, cfg.ppo.gamma, cfg.ppo.gae_lambda)
+        sampler = RolloutSampler(
+            pool, policy, cfg.rollout_steps, cfg.rollout_groups, cfg.ppo.gamma, cfg.ppo.gae_lambda, cfg.collection
+        )
         sampler.reset(derive_seed(cfg.seed, 0, rank, counters["update"]))
         started = time.perf_counter()
         samples_at_start = counters["samples"]

@@ -35,7 +35,10 @@ def _config(overrides):
 # --- config ------------------------------------------------------------------------------------------
 def test_paper_config_and_scaling_ladder():
     paper = load_config(FinetuneConfig, PAPER_CONFIG, [])
-    assert (paper.num_learners, paper.simulators.num_actors, paper.simulators.num_gpus_per_actor) == (8, 64, 0.5)
+    # 64 simulators: 32 actors (one per V100) hosting two CARLA servers each, stepped concurrently.
+    sims = paper.simulators
+    assert (paper.num_learners, sims.num_actors, sims.envs_per_actor, sims.num_gpus_per_actor) == (8, 32, 2, 1)
+    assert sims.parallel_envs and paper.collection.mode == "completion"
     assert (paper.ppo.total_batch, paper.ppo.minibatch, paper.total_samples) == (16384, 4096, 100_000_000)
     assert paper.rollout_steps == 256 and paper.envs_per_learner == 8
     assert paper.cluster.simulator_resource == "accelerator_type:V100"
@@ -53,6 +56,8 @@ def test_paper_config_and_scaling_ladder():
         (["ppo.total_batch=510", "ppo.minibatch=255"], "ppo.total_batch"),
         (["num_learners=2", "ppo.total_batch=512"], "simulators.num_actors"),
         (["rollout_groups=3"], "rollout_groups"),
+        (["collection.mode=async"], "collection.mode"),
+        (["collection.max_lead=0.5"], "collection.max_lead"),
         (["policy.action_space=steer"], "policy.action_space"),
         (["preemption.threshold=1.5"], "preemption.threshold"),
         (["ppo.minibatch=100"], "minibatch"),

@@ -5,8 +5,9 @@ env of the pool takes the next job from the queue (``reset_envs`` with the job's
 ``options={"route_id": ...}``), is stepped until its episode ends (the pool runs with autoreset off, so
 the final step returns the episode's metrics and the env waits), yields one ``EpisodeResult``, then takes
 the next job or goes idle (a ``None`` action). Steps run through the one stepping loop
-(``clear.platform.stepper``), double-buffered over lanes of the pool's groups, with one ``encode`` / ``act``
-call per lane step for all of its envs that have a job.
+(``clear.platform.stepper``): double-buffered over lanes of the pool's groups by default, or on whichever
+groups are ready (``collection.mode="completion"``), with one ``encode`` / ``act`` call per step of a set
+of groups for all of their envs that have a job.
 
 A job whose episode is lost to a simulator crash (``StepBatch.lost``) goes back to the front of the queue
 (at most ``max_requeues`` times, then ``RuntimeError`` naming it); a lost episode never yields a result.
@@ -34,7 +35,7 @@ import torch
 from clear.eval.results import IDENTITY_KEYS, EpisodeResult
 from clear.platform.local_pool import Pool
 from clear.platform.step_batch import StepBatch
-from clear.platform.stepper import Stepper
+from clear.platform.stepper import CollectionConfig, ReadyStepper, Stepper, build_stepper
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +78,7 @@ class EpisodeRunner:
         policy_name: str = "",
         on_result: Callable[[EpisodeResult, int, int], None] | None = None,
         max_requeues: int = 3,
+        collection: CollectionConfig | None = None,
     ):
         if pool.config.autoreset:
             raise ValueError(
@@ -92,6 +94,9 @@ class EpisodeRunner:
         self.deterministic, self.policy_name = deterministic, policy_name
         self.on_result, self.max_requeues = on_result, max_requeues
         self.observes_expert = observes == "expert_action"
+        # Default: two lanes, double-buffered; "completion" acts on whichever groups are ready.
+        self.collection = collection if collection is not None else CollectionConfig()
+        self.collection.validate()
 
     def run(self, jobs: Sequence[EpisodeJob]) -> list[EpisodeResult]:
         """One result per job, in job order."""
@@ -103,7 +108,7 @@ class EpisodeRunner:
             raise ValueError(f"the jobs span suites {suites}; a pool's envs drive one suite: run one pool per suite")
         if self.pool.in_flight:
             raise RuntimeError(f"the pool has steps in flight on groups {self.pool.in_flight}; collect() them first")
-        stepper = Stepper(self.pool, num_lanes=min(2, self.pool.num_groups), with_expert=self.observes_expert)
+        stepper = build_stepper(self.pool, self.collection, lanes=2, with_expert=self.observes_expert)
         drive = _Drive(self, jobs, stepper)
         stepper.run(drive)
         missing = [jobs[j] for j, result in enumerate(drive.results) if result is None]
@@ -114,7 +119,7 @@ class EpisodeRunner:
 class _Drive:
     """One ``run``: the job queue and per-env state, as the stepper's consumer."""
 
-    def __init__(self, runner: EpisodeRunner, jobs: list[EpisodeJob], stepper: Stepper):
+    def __init__(self, runner: EpisodeRunner, jobs: list[EpisodeJob], stepper: Stepper | ReadyStepper):
         self.runner, self.jobs, self.stepper = runner, jobs, stepper
         self.queue: deque[int] = deque(range(len(jobs)))
         self.requeues = [0] * len(jobs)
@@ -126,21 +131,26 @@ class _Drive:
 
     # --- StepConsumer --------------------------------------------------------------------------------
 
-    def actions(self, lane: int) -> list[Any] | None:
-        envs = self.stepper.lane_envs(lane)
+    def actions(self, groups: Sequence[int]) -> dict[int, list[Any]]:
+        envs = self.stepper.group_envs(groups)
         self._start_jobs([g for g in envs if g not in self.job_of])
         driving = [g for g in envs if g in self.job_of]
         if not driving:
-            return None  # nothing left for this lane: re-queued jobs go to the lane that lost them
+            return {}  # nothing left for these groups: re-queued jobs go to the group that lost them
         policy = self.runner.policy
         with torch.no_grad():
             features = policy.encode([self.inputs[g] for g in driving])
             actions, _, _ = policy.act(features, deterministic=self.runner.deterministic)
             env_actions = policy.env_actions(features, actions)
         chosen = dict(zip(driving, env_actions, strict=True))
-        return [chosen.get(g) for g in envs]
+        out = {}
+        for q in groups:
+            group_envs = self.runner.pool.group_env_range(q)
+            if any(g in chosen for g in group_envs):  # a group with no job left stops
+                out[q] = [chosen.get(g) for g in group_envs]
+        return out
 
-    def record(self, lane: int, batch: StepBatch) -> None:
+    def record(self, groups: Sequence[int], batch: StepBatch) -> None:
         for row, g in enumerate(batch.env_indices.tolist()):
             j = self.job_of.get(g)
             if j is None:

@@ -36,7 +36,10 @@ class LocalSimulatorPool(PoolLayout):
         super().__init__(config.num_actors, config.envs_per_actor, config.groups_per_actor)
         self.config = config
         self.simulator_resource = simulator_resource  # kept for the shared interface; nothing is placed
-        self._hosts = [SimulatorHost(env_factory, self.env_range(a), config.autoreset) for a in range(self.num_actors)]
+        self._hosts = [
+            SimulatorHost(env_factory, self.env_range(a), config.autoreset, config.parallel_envs)
+            for a in range(self.num_actors)
+        ]
         self._pending: dict[int, list[StepReply | None]] = {}  # group -> its (already computed) reply
         self._book = EpisodeBook(self.num_envs, config.autoreset)
         self._closed = False
@@ -119,8 +122,8 @@ class LocalSimulatorPool(PoolLayout):
             raise ValueError(f"num_returns must be in [1, {len(groups)}], got {num_returns}")
         return groups[:num_returns]
 
-    def collect(self, group_indices: Sequence[int]) -> StepBatch:
-        """The rows of the submitted steps of ``group_indices``, in that order."""
+    def collect(self, group_indices: Sequence[int], timeout_s: float | None = None) -> StepBatch:
+        """The rows of the submitted steps of ``group_indices``, in that order (already computed: no timeout)."""
         groups = self._check_in_flight(group_indices, self._pending)
         rows = Rows()
         for q in groups:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, cast, overload
 
 import gymnasium as gym
@@ -68,8 +69,13 @@ class SimulatorHost:
     ``SimulatorActor`` is this class as a Ray actor; the local pool and the benchmarks run it in-process.
     """
 
-    def __init__(self, env_factory: EnvFactory, env_indices: Sequence[int], autoreset: bool = True):
+    def __init__(
+        self, env_factory: EnvFactory, env_indices: Sequence[int], autoreset: bool = True, parallel_envs: bool = False
+    ):
         self._env_indices = [int(i) for i in env_indices]
+        # Step a call's envs concurrently in threads: for envs that wait on a simulator server (two CARLA
+        # servers per actor, as in the paper), a call then takes the slowest env's latency, not the sum.
+        self._threads = ThreadPoolExecutor(len(env_indices)) if parallel_envs and len(env_indices) > 1 else None
         self._envs = [env_factory(i) for i in self._env_indices]
         self.autoreset = bool(autoreset)
         k = len(self._envs)
@@ -137,14 +143,19 @@ class SimulatorHost:
                 f"envs {finished} finished their episodes and autoreset is off: reset them or pass None as "
                 "their actions"
             )
+        stepping = [(k, action) for k, action in zip(slots, actions, strict=True) if action is not None]
+        if self._threads is not None and len(stepping) > 1:
+            transitions = list(self._threads.map(lambda item: self._timed_step(*item), stepping))
+        else:
+            transitions = [self._timed_step(k, action) for k, action in stepping]
+        by_slot = dict(zip((k for k, _ in stepping), transitions, strict=True))
         results: list[StepReply | None] = []
         for k, action in zip(slots, actions, strict=True):  # lengths checked above
             if action is None:
                 results.append(None)
                 continue
-            started = time.perf_counter()
-            obs, reward, terminated, truncated, info = self._envs[k].step(action)
-            self._env_seconds += time.perf_counter() - started
+            (obs, reward, terminated, truncated, info), seconds = by_slot[k]
+            self._env_seconds += seconds
             self._steps += 1
             ended = bool(terminated or truncated)
             if ended and self.autoreset:
@@ -215,6 +226,12 @@ class SimulatorHost:
         }
 
     # --- helpers -----------------------------------------------------------------------------------
+
+    def _timed_step(self, k: int, action: Any) -> tuple[tuple, float]:
+        """One env step and its seconds (touches only env ``k``: safe to run in a thread)."""
+        started = time.perf_counter()
+        transition = self._envs[k].step(action)
+        return transition, time.perf_counter() - started
 
     def _reset_env(self, k: int, seed: int | None, options: dict | None) -> tuple[Any, dict]:
         started = time.perf_counter()

@@ -84,6 +84,9 @@ class SimPoolConfig:
     backend: str = "ray"
     # Reset an env as soon as its episode ends (same-step); off, the env waits for reset_envs (episode runner).
     autoreset: bool = True
+    # Step the envs of one call concurrently, in threads: for envs that wait on a simulator server (CARLA:
+    # two servers per actor); highway-env steps in Python under the GIL and gains nothing from it.
+    parallel_envs: bool = False
 
     def validate(self) -> None:
         """Raise ``ConfigError`` (a ``ValueError``) naming the first bad field."""
@@ -142,7 +145,8 @@ class SimulatorPool(ActorRecovery):
         )
         # Handles typed Any: Ray's stubs do not type the methods of an actor class built by ray.remote(Cls).
         self._actors = [
-            actor_class.remote(env_factory, list(self.env_range(a)), config.autoreset) for a in range(config.num_actors)
+            actor_class.remote(env_factory, list(self.env_range(a)), config.autoreset, config.parallel_envs)
+            for a in range(config.num_actors)
         ]
         self._pending = {}
         self._lost_idle = {}
@@ -306,25 +310,30 @@ class SimulatorPool(ActorRecovery):
         deadline = None if timeout is None else time.monotonic() + timeout
         while live and len(ready) < num_returns:
             remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
-            done, _ = ray.wait(list(live), num_returns=1, timeout=remaining)
-            if not done:
-                break
+            # Up to all the groups still needed at once: one ray.wait returns every ref ready by the deadline.
+            needed = min(num_returns - len(ready), len(live))
+            done, _ = ray.wait(list(live), num_returns=needed, timeout=remaining)
             for ref in done:
                 ready.update(live.pop(ref))
+            if not done or remaining == 0.0:
+                break
         return [q for q in groups if q in ready][:num_returns]
 
-    def collect(self, group_indices: Sequence[int]) -> StepBatch:
+    def collect(self, group_indices: Sequence[int], timeout_s: float | None = None) -> StepBatch:
         """Wait for the in-flight steps of ``group_indices`` and return their rows in that order.
 
         Crashed or hung actors are restarted and their envs reported as lost episodes (see
         ``sim_recovery`` for several groups per actor); raises ``SimulatorUnavailable`` if one cannot come
-        back (the other replies of this call are dropped).
+        back (the other replies of this call are dropped). ``timeout_s`` (default ``step_timeout_s``) is
+        the longest wait for the replies: the completion-driven stepper passes 0 for a group it has
+        already waited on for ``step_timeout_s``, so a hang is declared without a second wait.
         """
         groups = self._check_in_flight(group_indices, self._pending)
         try:
             live = [q for q in groups if self._pending[q].lost is None]
             refs = list(dict.fromkeys(self._pending[q].live_ref() for q in live))  # one call may carry several groups
-            by_ref = dict(zip(refs, self._gather(refs, self.config.step_timeout_s), strict=True))  # one reply per ref
+            timeout = self.config.step_timeout_s if timeout_s is None else timeout_s
+            by_ref = dict(zip(refs, self._gather(refs, timeout), strict=True))  # one reply per ref
             replies = {}
             for q in live:
                 reply, part = by_ref[self._pending[q].live_ref()], self._pending[q].part

@@ -11,7 +11,7 @@ use_gpu: true
 cpus_per_learner: 4
 max_failures: 3
 checkpoint_every: 20
-rollout_groups: 2
+rollout_groups: 2     # collection.mode=sync only
 ppo:
   total_batch: 16384    # T = 16384 / 64 simulators = 256 steps per simulator per update
   minibatch: 4096
@@ -23,13 +23,18 @@ ppo:
   lr_schedule: linear
 policy:
   action_space: waypoint
+collection:
+  mode: completion      # act on whichever simulators are ready: a 2 s CARLA stall holds only its own envs
 simulators:
-  num_actors: 64
-  envs_per_actor: 1
+  # 64 simulators as the paper runs them: two CARLA servers per V100, one actor per V100 hosting both and
+  # stepping them concurrently (parallel_envs), so one Ray call per actor step instead of one per server.
+  num_actors: 32
+  envs_per_actor: 2
   groups_per_actor: 1
-  simulator_resource_per_actor: 0.001   # the V100 tag only pins the node; the GPU share packs 2 per GPU
-  num_gpus_per_actor: 0.5
-  num_cpus_per_actor: 1
+  parallel_envs: true
+  simulator_resource_per_actor: 0.001   # the V100 tag only pins the node
+  num_gpus_per_actor: 1                 # one V100 per actor: its two servers render on it
+  num_cpus_per_actor: 2
   step_timeout_s: 120
   restart_timeout_s: 600
 preemption:
