@@ -10,7 +10,8 @@ Prints ONE JSON object to stdout (progress on stderr). Per simulator-actor count
    same envs (actor-major, as the pool), reset from the same seeds, replay that trace: the same env
    config, actions, seed schedule and therefore the same resets. Steps/s and env core-seconds per step.
 3. ``finetune``: ``pipelines/finetune.py`` (embedded local Ray, one CPU learner) on the same config and
-   sample budget. Every figure is over the same updates, 2..N (update 1 pays Ray's and torch's warm-up):
+   sample budget, once per collection mode (``--modes``: ``sync`` lanes and ``completion``-driven).
+   Every figure is over the same updates, 2..N (update 1 pays Ray's and torch's warm-up):
    samples/s of the whole loop from ``elapsed_seconds``, rollout-only samples/s, simulator utilisation
    incl. and excl. the PPO update, mean rollout / update seconds, the VLA's share of rollout time.
 4. ``ideal``: cores / (env core-s per step + VLA core-s per sample at the batch the sampler uses +
@@ -249,9 +250,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--actors", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--checkpoint", type=Path, default=None, help="pretrain VLA checkpoint (default: tiny random)")
     parser.add_argument("--ideal-threads", type=int, default=1, help="torch threads for the VLA and PPO terms")
+    parser.add_argument("--modes", nargs="+", default=["sync", "completion"], choices=["sync", "completion"])
+    parser.add_argument("--overrides", nargs="*", default=[], help="extra finetune config overrides (key=value)")
     parser.add_argument("--quick", action="store_true", help="192 samples at batch 64, 1 actor: a smoke run")
     args = parser.parse_args(argv)
-    samples, extra = (192, QUICK_PPO) if args.quick else (args.samples, [])
+    samples, extra = (192, [*QUICK_PPO, *args.overrides]) if args.quick else (args.samples, list(args.overrides))
     actors_list = [1] if args.quick else args.actors
     result: dict = {
         "benchmark": NAME,
@@ -261,6 +264,7 @@ def main(argv: list[str] | None = None) -> dict:
             "samples_per_run": samples,
             "actors": actors_list,
             "overrides": extra,
+            "modes": args.modes,
             "ideal_torch_threads": args.ideal_threads,
             "cores": usable_cores(),
         },
@@ -286,8 +290,13 @@ def main(argv: list[str] | None = None) -> dict:
             vla_cs = vla_core_s_per_sample(policy, trace["observations"], vla_batch, 0.5 if args.quick else 3.0)
             ppo_cs, ppo_wall = ppo_core_s_per_sample(agent, trace["batch"], config.ppo, 1 if args.quick else 3)
             ideal = ideal_rate(usable_cores(), raw["env_core_s_per_step"], vla_cs, ppo_cs)
-            progress(NAME, f"  finetune stage, {actors} simulator actor(s)")
-            stage = finetune_run(config)
+            stages = {}
+            for mode in args.modes:  # the same config, seeds and sample budget: only the collection mode differs
+                progress(NAME, f"  finetune stage, {actors} simulator actor(s), collection {mode}")
+                (root / mode).mkdir(exist_ok=True)
+                stages[mode] = finetune_run(
+                    stage_config(checkpoint, actors, samples, root / mode, [*extra, f"collection.mode={mode}"])
+                )
             result["per_actors"][str(actors)] = {
                 "setup": {
                     "simulator_actors": actors,
@@ -310,12 +319,16 @@ def main(argv: list[str] | None = None) -> dict:
                     "torch_threads": args.ideal_threads,
                     "samples_per_s": ideal,
                 },
-                "finetune": stage,
+                "finetune": stages,
                 "comparison": {
-                    "pipeline_over_ideal": stage["samples_per_s"] / ideal,
-                    "rollout_over_ideal": stage["rollout_samples_per_s"] / ideal,
-                    "pipeline_over_raw_replay": stage["samples_per_s"] / raw["steps_per_s"],
-                    "rollout_over_raw_replay": stage["rollout_samples_per_s"] / raw["steps_per_s"],
+                    mode: {
+                        "pipeline_over_ideal": stage["samples_per_s"] / ideal,
+                        "rollout_over_ideal": stage["rollout_samples_per_s"] / ideal,
+                        "pipeline_over_raw_replay": stage["samples_per_s"] / raw["steps_per_s"],
+                        "rollout_over_raw_replay": stage["rollout_samples_per_s"] / raw["steps_per_s"],
+                        "meets_0p85_of_ideal": stage["samples_per_s"] >= 0.85 * ideal,
+                    }
+                    for mode, stage in stages.items()
                 },
             }
         if not args.quick:

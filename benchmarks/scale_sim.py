@@ -181,16 +181,19 @@ def drive(config: dict, rank: int, world: int, wrap=None, all_reduce=None) -> di
 
     from clear.platform import SimPoolConfig, SimulatorPool
     from clear.platform.sampler import RolloutSampler
+    from clear.platform.stepper import CollectionConfig
     from clear.rl import MLPActorCritic, PPOConfig, ppo_update
     from clear.rl.ppo import all_reduce_mean
 
     torch.manual_seed(rank)
     actors = config["actors"] // world
+    per_actor = config["envs_per_actor"]
     pool = SimulatorPool(
         SimPoolConfig(
             num_actors=actors,
-            envs_per_actor=1,
-            groups_per_actor=1,
+            envs_per_actor=per_actor,
+            groups_per_actor=1,  # one call per actor; its envs step in threads (two CARLA servers per actor)
+            parallel_envs=per_actor > 1,
             num_cpus_per_actor=0,
             step_timeout_s=120,
             restart_timeout_s=300,
@@ -200,17 +203,22 @@ def drive(config: dict, rank: int, world: int, wrap=None, all_reduce=None) -> di
     agent = MLPActorCritic(FEATURES, 2)
     ddp_agent = wrap(agent) if wrap is not None else agent
     optimizer = torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5)
-    sampler = RolloutSampler(pool, ImageStatsPolicy(agent), config["steps"], rollout_groups=2)
-    batch = config["steps"] * config["actors"]
+    sampler = RolloutSampler(
+        pool, ImageStatsPolicy(agent), config["steps"], rollout_groups=2, collection=CollectionConfig(config["mode"])
+    )
+    batch = config["steps"] * config["actors"] * per_actor
     ppo = PPOConfig(total_batch=batch, minibatch=batch // 4)
     try:
         sampler.reset(seed=rank)
         sampler.collect()  # warm-up: first calls into fresh actor processes
         totals = np.zeros(7)
+        busy_in_rollouts = 0.0  # simulator seconds inside env.step/reset during the measured rollouts
         timing_before = pool.timing()
         began = time.perf_counter()
         for _ in range(config["rollouts"]):
+            window = pool.timing()
             rollout = sampler.collect()
+            busy_in_rollouts += sum(env_s for _, env_s, _ in _busy(window, pool.timing()))
             t0 = time.perf_counter()
             ppo_update(
                 ddp_agent,
@@ -231,15 +239,22 @@ def drive(config: dict, rank: int, world: int, wrap=None, all_reduce=None) -> di
                 len(rollout.episodes),
             ]
         loop = time.perf_counter() - began
-        per_actor = _busy(timing_before, pool.timing())
-        ideal = sum(steps / env_s for steps, env_s, _ in per_actor if env_s > 0)
-        busy = [sum(x[i] for x in per_actor) for i in range(3)]
-        stats = torch.tensor([*totals, loop, ideal, *busy], dtype=torch.float64)
+        actor_windows = _busy(timing_before, pool.timing())
+        # An actor's env seconds sum over its envs, which step concurrently: its rate is envs x steps / env_s.
+        ideal = sum(per_actor * steps / env_s for steps, env_s, _ in actor_windows if env_s > 0)
+        busy = [sum(x[i] for x in actor_windows) for i in range(3)]
+        simulators = actors * per_actor
+        # Share of simulator time busy: inside the measured rollouts, and over the whole loop (update included).
+        utilization = [busy_in_rollouts / (simulators * totals[1]), busy[1] / (simulators * loop)]
+        stats = torch.tensor([*totals, loop, ideal, *busy, *utilization], dtype=torch.float64)
         maxima = stats.clone()
         if all_reduce is not None:
             all_reduce(stats)  # sums
             all_reduce(maxima, op=dist.ReduceOp.MAX)
-        steps, rollout_s_sum, wait_s, act_s, encode_s, update_s, episodes, _, ideal, _, env_s, resets = stats.tolist()
+        steps, rollout_s_sum, wait_s, act_s, encode_s, update_s, episodes, _, ideal, _, env_s, resets, *_ = (
+            stats.tolist()
+        )
+        util_rollout, util_loop = (stats[12:14] / world).tolist()  # means over learners
         summary = {
             "env_steps": steps,
             "rollout_seconds_max": maxima[1].item() / config["rollouts"],
@@ -253,13 +268,15 @@ def drive(config: dict, rank: int, world: int, wrap=None, all_reduce=None) -> di
             "ideal_steps_per_s": ideal,
             "mean_env_ms_per_step": 1000 * env_s / steps,
             "actors_per_learner": float(actors),
+            "sim_utilization_rollout": util_rollout,
+            "sim_utilization_incl_update": util_loop,
         }
         return summary
     finally:
         pool.close()
 
 
-def measure(actors: int, obs: str, args: argparse.Namespace) -> dict:
+def measure(actors: int, obs: str, mode: str, args: argparse.Namespace) -> dict:
     """One embedded Ray instance, ``learners`` Ray Train workers (0: the driver) driving ``actors`` simulators."""
     shape = OBS_SHAPES[obs]
     ray.init(
@@ -277,6 +294,8 @@ def measure(actors: int, obs: str, args: argparse.Namespace) -> dict:
         "latency": args.latency,
         "steps": args.steps,
         "rollouts": args.rollouts,
+        "mode": mode,
+        "envs_per_actor": args.envs_per_actor,
     }
     try:
         if args.learners == 0:  # the driver is the one learner (no Ray Train, no DDP): the quick path
@@ -285,7 +304,7 @@ def measure(actors: int, obs: str, args: argparse.Namespace) -> dict:
             metrics = _fit(loop_config, args.learners)
     finally:
         ray.shutdown()
-    return _report(actors, obs, args, metrics, started)
+    return _report(actors, obs, mode, args, metrics, started)
 
 
 def _fit(loop_config: dict, learners: int) -> dict:
@@ -308,40 +327,61 @@ def _fit(loop_config: dict, learners: int) -> dict:
         return json.loads(result_path.read_text())
 
 
-def _report(actors: int, obs: str, args: argparse.Namespace, metrics: dict, started: float) -> dict:
+def _report(actors: int, obs: str, mode: str, args: argparse.Namespace, metrics: dict, started: float) -> dict:
     shape = OBS_SHAPES[obs]
     ideal = metrics["ideal_steps_per_s"]
-    rollout_rate = actors * args.steps / metrics["rollout_seconds_max"]
+    simulators = actors * args.envs_per_actor
+    rollout_rate = simulators * args.steps / metrics["rollout_seconds_max"]
     end_to_end = metrics["env_steps"] / metrics["loop_seconds_max"]
     obs_bytes = int(np.prod(shape)) + 4
     return {
         "setup": {
+            "collection_mode": mode,
             "simulator_actors": actors,
+            "envs_per_actor": args.envs_per_actor,
+            "simulators": simulators,
             "learners": args.learners,
             "obs": obs,
             "obs_shape_uint8": list(shape),
             "obs_bytes_per_step": obs_bytes,
             "rollout_steps": args.steps,
-            "total_batch": args.steps * actors,
+            "total_batch": args.steps * simulators,
             "measured_rollouts": args.rollouts,
             "episode_steps": [20, 60],
         },
         "ideal_steps_per_s": ideal,
-        "nominal_steps_per_s": actors / Latency(args.latency).mean_s,
+        "nominal_steps_per_s": simulators / Latency(args.latency).mean_s,
         "mean_env_ms_per_step": metrics["mean_env_ms_per_step"],
         "rollout_steps_per_s": rollout_rate,
         "rollout_over_ideal": rollout_rate / ideal,
         "end_to_end_steps_per_s": end_to_end,
         "end_to_end_over_ideal": end_to_end / ideal,
         "obs_mb_per_s_rollout": rollout_rate * obs_bytes / 1e6,
-        "target": "rollout >= 0.9 x ideal (paper obs size only)",
-        "meets_0p9_of_ideal": rollout_rate >= 0.9 * ideal if obs == "paper" else None,
+        "sim_utilization_rollout": metrics["sim_utilization_rollout"],
+        "sim_utilization_incl_update": metrics["sim_utilization_incl_update"],
+        "target": TARGET,
+        "meets_target": _meets(args, metrics["sim_utilization_rollout"], rollout_rate / ideal),
         "episodes_ended": int(metrics["episodes_ended"]),
         "resets": int(metrics["resets"]),
         "learner_time_split": {k: metrics[k] for k in ("wait_share", "act_share", "encode_share")},
         "update_seconds_mean": metrics["update_seconds_mean"],
         "total_wall_s_incl_startup": time.perf_counter() - started,
     }
+
+
+TARGET = (
+    "CARLA-like latency (carla profile): sim utilization in rollouts >= 0.95 and rollout >= 0.95 x ideal; "
+    "constant latency <= 50 ms: rollout >= 0.9 x ideal"
+)
+
+
+def _meets(args: argparse.Namespace, utilization: float, over_ideal: float) -> bool | None:
+    latency = Latency(args.latency)
+    if latency.kind == "carla":
+        return utilization >= 0.95 and over_ideal >= 0.95
+    if latency.mean_s <= 0.05:
+        return over_ideal >= 0.9
+    return None
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -352,6 +392,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--learners", type=int, default=2, help="Ray Train workers (0: the driver learns, no DDP)")
     parser.add_argument("--steps", type=int, default=32, help="rollout steps per env per update (T)")
     parser.add_argument("--rollouts", type=int, default=2, help="measured rollouts (after one warm-up)")
+    parser.add_argument("--envs-per-actor", type=int, default=1, help="envs per actor, stepped in threads")
+    parser.add_argument("--modes", nargs="+", default=["sync", "completion"], choices=["sync", "completion"])
     parser.add_argument(
         "--quick", action="store_true", help="4 actors, the driver as learner, 20 ms steps, T=24: a smoke run"
     )
@@ -377,8 +419,9 @@ def main(argv: list[str] | None = None) -> dict:
     with json_stdout():
         for actors in args.actors:
             for obs in args.obs:
-                progress(NAME, f"{actors} simulator actors, {obs} observations, latency {args.latency}")
-                result["runs"][f"{actors}_{obs}"] = measure(actors, obs, args)
+                for mode in args.modes:  # same seeds, same work: only the collection mode differs
+                    progress(NAME, f"{actors} simulator actors, {obs} observations, latency {args.latency}, {mode}")
+                    result["runs"][f"{actors}_{obs}_{mode}"] = measure(actors, obs, mode, args)
         emit(result)
     return result
 

@@ -86,6 +86,7 @@ from clear.platform.stages import (
     identity_config,
     stage_identity,
 )
+from clear.platform.stepper import CollectionConfig
 from clear.platform.tracking import Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 
 log = logging.getLogger("clear.evaluate")
@@ -186,13 +187,16 @@ class EvaluateConfig:
     simulators: SimPoolConfig = field(
         default_factory=lambda: SimPoolConfig(num_actors=1, envs_per_actor=4, groups_per_actor=2, autoreset=False)
     )
+    # How the runner steps the pool: "sync" lanes or "completion" (drive whichever envs are ready).
+    collection: CollectionConfig = field(default_factory=CollectionConfig)
     open_loop: OpenLoopConfig = field(default_factory=OpenLoopConfig)
     video: VideoConfig = field(default_factory=VideoConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     # Identity: the policies' checkpoint *contents* and the open-loop dataset's content hash are inputs
-    # (their paths are not); the pool's shape only changes how fast the same seeded episodes are driven.
-    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("policies", "open_loop.data_dir", "simulators")
+    # (their paths are not); the pool's shape and the collection mode only change how fast the same seeded
+    # episodes are driven (a deterministic policy's result depends on route, seed and policy only).
+    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("policies", "open_loop.data_dir", "simulators", "collection")
 
     def validate(self) -> None:
         self.policies = {label: source for label, source in self.policies.items() if source is not None}
@@ -242,6 +246,7 @@ class EvaluateConfig:
         self.env.protocol = self.protocol
         validate_section("env", self.env)
         validate_section("simulators", self.simulators)
+        validate_section("collection", self.collection)
         if self.simulators.autoreset:
             raise ConfigError(
                 "config key 'simulators.autoreset': the episode runner drives one job per reset; must be false"
@@ -486,7 +491,12 @@ class EvaluateRecipe:
         try:
             self.simulator_nodes.update(pool.placement())  # provenance: where the episodes were driven
             runner = EpisodeRunner(
-                pool, loaded.policy, deterministic=True, policy_name=label, on_result=progress.callback(label)
+                pool,
+                loaded.policy,
+                deterministic=True,
+                policy_name=label,
+                on_result=progress.callback(label),
+                collection=cfg.collection,
             )
             return runner.run(jobs)
         finally:

@@ -121,11 +121,15 @@ def test_cheap_benchmark_quick_mode_prints_one_json_with_its_setup(script, keys)
 
 
 def test_scale_sim_quick_runs_through_the_pool_with_resets():
-    result = _run_json("scale_sim.py", "--quick", "--obs", "tiny", timeout=180)
-    run = result["runs"]["4_tiny"]
-    assert run["setup"]["obs_shape_uint8"] == [64, 128, 3] and result["setup"]["latency"]["kind"] == "constant"
-    assert 0 < run["rollout_over_ideal"] <= 1.05 and run["ideal_steps_per_s"] > 0
-    assert run["meets_0p9_of_ideal"] is None  # the target applies to the paper size only
+    result = _run_json("scale_sim.py", "--quick", "--obs", "tiny", timeout=240)
+    assert sorted(result["runs"]) == ["4_tiny_completion", "4_tiny_sync"]  # both modes, one run
+    for mode in ("sync", "completion"):
+        run = result["runs"][f"4_tiny_{mode}"]
+        assert run["setup"]["collection_mode"] == mode
+        assert run["setup"]["obs_shape_uint8"] == [64, 128, 3] and result["setup"]["latency"]["kind"] == "constant"
+        assert 0 < run["rollout_over_ideal"] <= 1.05 and run["ideal_steps_per_s"] > 0
+        assert 0 < run["sim_utilization_incl_update"] <= run["sim_utilization_rollout"] <= 1.0
+        assert isinstance(run["meets_target"], bool)  # 20 ms steps: the 0.9-of-ideal target applies
 
 
 def test_scale_sim_runs_a_two_learner_ddp_group():
@@ -134,9 +138,10 @@ def test_scale_sim_runs_a_two_learner_ddp_group():
     result = _run_json(
         "scale_sim.py",
         *("--actors", "4", "--learners", "2", "--obs", "tiny", "--latency", "constant:20"),
-        *("--steps", "16", "--rollouts", "1"),
+        *("--steps", "16", "--rollouts", "1", "--modes", "completion", "--envs-per-actor", "2"),
         timeout=300,
     )
-    run = result["runs"]["4_tiny"]
+    run = result["runs"]["4_tiny_completion"]
+    assert run["setup"]["simulators"] == 8
     assert result["setup"]["learners"] == 2
     assert 0 < run["rollout_over_ideal"] <= 1.05 and run["ideal_steps_per_s"] > 0

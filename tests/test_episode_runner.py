@@ -23,6 +23,7 @@ from clear.envs.suite_eval import run_route
 from clear.eval.results import EpisodeResult
 from clear.platform import LocalSimulatorPool, SimPoolConfig, SimulatorPool
 from clear.platform.episode_runner import EpisodeJob, EpisodeRunner
+from clear.platform.stepper import CollectionConfig
 
 # Ray workers cannot import this test module (tests/ is not on their path): ship its envs by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -230,3 +231,15 @@ def test_exceeding_max_requeues_raises_naming_the_job(toy_ray_pool):
     with pytest.raises(RuntimeError, match=r"job EpisodeJob\(suite='toy', route_id=2, seed=12\) was lost .* 1 times"):
         EpisodeRunner(toy_ray_pool, policy, max_requeues=0).run(TOY_JOBS)
     assert toy_ray_pool.in_flight == []  # the pool is left usable
+
+
+def test_completion_mode_drives_the_same_episodes_with_a_crash(toy_ray_pool):
+    local = LocalSimulatorPool(SimPoolConfig(num_actors=2, envs_per_actor=2, autoreset=False), make_toy_route_env)
+    expected = EpisodeRunner(local, ToyPolicy()).run(TOY_JOBS)
+    policy = ToyPolicy(pid=toy_ray_pool.pids()[0], kill_at=4)
+    runner = EpisodeRunner(toy_ray_pool, policy, policy_name="toy", collection=CollectionConfig(mode="completion"))
+    results = runner.run(TOY_JOBS)
+    assert toy_ray_pool.restarts == [1, 0]
+    assert [(r.route_id, r.seed) for r in results] == [(j.route_id, j.seed) for j in TOY_JOBS]
+    assert [r.metrics for r in results] == [r.metrics for r in expected]
+    assert toy_ray_pool.in_flight == []
