@@ -178,9 +178,10 @@ def finetune_run(config: FinetuneConfig) -> dict:
 
     from pipelines.finetune import run_finetune
 
-    started = time.perf_counter()
+    started, cpu_before = time.perf_counter(), _machine_cpu()
     recipe, _, metrics = run_finetune(config)
     wall = time.perf_counter() - started
+    busy, total = (after - before for after, before in zip(_machine_cpu(), cpu_before, strict=True))
     client = MlflowClient(tracking_uri=recipe.tracker.uri)
 
     def history(key: str) -> list[float]:
@@ -190,8 +191,8 @@ def finetune_run(config: FinetuneConfig) -> dict:
     if len(samples) < 2:
         raise SystemExit(f"{NAME}: the finetune run made {len(samples)} update(s); --samples must allow >= 2")
     used = slice(1, None)  # updates 2..N for every figure
-    rollout_s, update_s, vla_s = (
-        np.array(history(k)[used]) for k in ("rollout_seconds", "update_seconds", "vla_seconds")
+    rollout_s, update_s, vla_s, vla_cpu_s = (
+        np.array(history(k)[used]) for k in ("rollout_seconds", "update_seconds", "vla_seconds", "vla_cpu_seconds")
     )
     trained = samples[-1] - samples[0]
     tags = client.get_run(recipe.tracker.run_id).data.tags
@@ -207,10 +208,24 @@ def finetune_run(config: FinetuneConfig) -> dict:
         "rollout_seconds_mean": float(rollout_s.mean()),
         "update_seconds_mean": float(update_s.mean()),
         "vla_share_of_rollout": float(vla_s.sum() / rollout_s.sum()),
+        # VLA seconds per sample in the stage, and the share of them the learner's process was on a core:
+        # against the ideal's vla_core_s_per_sample (measured alone), what co-scheduling costs.
+        "vla_s_per_sample": float(vla_s.sum() / trained),
+        "vla_cpu_over_wall": float(vla_cpu_s.sum() / vla_s.sum()),
         "episodes_ended": int(sum(history("episodes"))),
         "learner_torch_threads": int(tags.get("learner_torch_threads", "0")) or None,
         "stage_wall_s": wall,
+        # Share of this machine's CPU time that was busy over the whole stage (start-up included): near 1,
+        # the cores are saturated and only less work per sample (not better scheduling) goes faster.
+        "machine_cpu_busy_over_stage": busy / total if total else None,
     }
+
+
+def _machine_cpu() -> tuple[float, float]:
+    """(busy, total) jiffies of all CPUs so far, from /proc/stat (idle and iowait count as not busy)."""
+    fields = [float(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = fields[3] + fields[4]
+    return sum(fields) - idle, sum(fields)
 
 
 def paper_ppo_update(repeats: int = 2) -> dict:

@@ -13,7 +13,7 @@ The same task for both sides:
 The same number of env processes on both sides, in two setups (both sides measured in each):
 - ``1_env_process``: SB3 ``DummyVecEnv`` (the 4 envs, each with an unbatched VLA forward per step, in
   the learner's own process, torch at ``--sb3-threads``, default 1 like CLEAR's learner) vs CLEAR's
-  local default (1 simulator actor hosting the 4 envs in 2 alternating groups; the VLA batched on the
+  former local default (1 simulator actor hosting the 4 envs in 2 alternating groups; the VLA batched on the
   learner).
 - ``4_env_processes``: SB3 ``SubprocVecEnv`` (one process per env, each running its own VLA forward,
   torch 1 thread per process) vs CLEAR with 4 simulator actors of 1 env each (0.25 CPU each).
@@ -163,15 +163,17 @@ def run_clear(checkpoint: Path, samples: int, root: Path, actors: int, extra: li
 
     from pipelines.finetune import run_finetune
 
-    overrides = list(extra)
-    if actors > 1:  # one env per actor; 2 CPUs locally: the learner takes one, the actors share the other
+    # NUM_ENVS envs on both sides, whatever the finetune default's shape: 1 actor hosting all of them in 2
+    # alternating groups, or one env per actor; 2 CPUs locally: the learner takes one, the actors share the other.
+    overrides = [*extra, f"simulators.num_actors={actors}", f"simulators.envs_per_actor={NUM_ENVS // actors}"]
+    if actors > 1:
         overrides += [
             f"cluster.local_resources.sim={actors}",  # one simulator slot per actor on the embedded cluster
-            f"simulators.num_actors={actors}",
-            f"simulators.envs_per_actor={NUM_ENVS // actors}",
             "simulators.groups_per_actor=1",
             f"simulators.num_cpus_per_actor={1 / actors}",
         ]
+    else:
+        overrides += ["simulators.groups_per_actor=2", "simulators.num_cpus_per_actor=1"]
     config = bench_finetune_config(checkpoint, root, f"vs_sb3_{actors}", samples, overrides)
     started = time.perf_counter()
     recipe, _, metrics = run_finetune(config)
@@ -209,9 +211,11 @@ def main(argv: list[str] | None = None) -> dict:
 
     extra = ["ppo.total_batch=64", "ppo.minibatch=32"] if args.quick else []
     samples, setups = (128, ["1_env_process"]) if args.quick else (args.samples, args.setups)
-    config = load_config(FinetuneConfig, DEFAULT_CONFIG, extra)
-    if config.simulators.num_actors * config.simulators.envs_per_actor != NUM_ENVS:
-        raise SystemExit(f"the finetune default no longer has {NUM_ENVS} envs; update NUM_ENVS")
+    config = load_config(
+        FinetuneConfig,
+        DEFAULT_CONFIG,
+        [*extra, "simulators.num_actors=1", f"simulators.envs_per_actor={NUM_ENVS}", "simulators.num_cpus_per_actor=1"],
+    )
     result: dict = {
         "benchmark": NAME,
         "machine": machine_info(),

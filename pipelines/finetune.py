@@ -369,6 +369,7 @@ def train_loop_per_worker(loop_config: dict) -> None:
                     "rollout_seconds": rollout.seconds,
                     "update_seconds": update_seconds,
                     "vla_seconds": rollout.encode_seconds,
+                    "vla_cpu_seconds": rollout.encode_cpu_seconds,  # < vla_seconds: the VLA waited for a core
                     # Share of simulator wall time spent in env.step/reset from rollout start to
                     # the end of this update's PPO step (the simulators idle during the update):
                     "sim_utilization_incl_update": busy_loop / wall_loop if wall_loop else 0.0,

@@ -35,6 +35,7 @@ from clear.models.vla import VLAConfig
 from clear.platform.cluster import ClusterConfig
 from clear.platform.preemption import PreemptionConfig
 from clear.platform.sim_pool import SimPoolConfig
+from clear.platform.stepper import CollectionConfig
 from clear.platform.tracking import TrackingConfig
 from clear.rl.ppo import PPOConfig
 from pipelines import ablate, evaluate, finetune, full, prep, pretrain, sim_demo
@@ -71,6 +72,7 @@ BAD_VALUE: dict[type, tuple[str, str]] = {
     LabelConfig: ("speed_dt", "0"),
     SimPoolConfig: ("num_actors", "0"),
     PreemptionConfig: ("threshold", "1.5"),
+    CollectionConfig: ("mode", "async"),
     ClusterConfig: ("num_cpus", "0"),
     TrackingConfig: ("experiment", "' '"),
     EvaluateConfig: ("seeds", "0"),

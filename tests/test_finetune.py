@@ -54,8 +54,8 @@ def test_paper_config_and_scaling_ladder():
     [
         (["scaling_point=20M"], "scaling_point"),
         (["ppo.total_batch=510", "ppo.minibatch=255"], "ppo.total_batch"),
-        (["num_learners=2", "ppo.total_batch=512"], "simulators.num_actors"),
-        (["rollout_groups=3"], "rollout_groups"),
+        (["num_learners=4", "ppo.total_batch=512"], "simulators.num_actors"),
+        (["rollout_groups=5"], "rollout_groups"),
         (["collection.mode=async"], "collection.mode"),
         (["collection.max_lead=0.5"], "collection.max_lead"),
         (["policy.action_space=steer"], "policy.action_space"),
@@ -97,6 +97,10 @@ def _overrides(root, vla_checkpoint, **extra):
         "ppo.epochs": 2,
         "total_samples": 128,
         "checkpoint_every": 1,
+        # The shape these tests were written for (1 actor x 4 envs: episodes end within 128 samples);
+        # the 2 x 8 local default runs in tests/test_main_jobs.py.
+        "simulators.num_actors": 1,
+        "simulators.envs_per_actor": 4,
         "simulators.step_timeout_s": 60,
         "simulators.restart_timeout_s": 120,
         "policy.hidden": 32,

@@ -377,6 +377,8 @@ def _full(root: Path, *extra: str) -> dict:
             "finetune.total_samples=128",
             "finetune.ppo.total_batch=64",
             "finetune.ppo.minibatch=16",
+            "finetune.simulators.num_actors=1",  # less start-up than the 2 x 8 local default
+            "finetune.simulators.envs_per_actor=4",
             "finetune.checkpoint_every=1",
             *TINY_EVALUATE,
             *extra,

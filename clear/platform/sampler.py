@@ -97,6 +97,9 @@ class Rollout:
     episodes: list[FinishedEpisode]
     seconds: float  # wall time of the collection
     encode_seconds: float  # frozen-feature (VLA) time inside it
+    # CPU seconds of this process inside those encodes: below encode_seconds when the learner's core is
+    # shared (with the simulators, locally) and the VLA waits for it.
+    encode_cpu_seconds: float
     act_seconds: float  # actor-critic sampling time inside it
     wait_seconds: float  # time blocked on simulator replies
 
@@ -200,6 +203,7 @@ class RolloutSampler:
             episodes=collection.episodes,
             seconds=time.perf_counter() - started,
             encode_seconds=collection.encode_seconds,
+            encode_cpu_seconds=collection.encode_cpu_seconds,
             act_seconds=collection.act_seconds,
             wait_seconds=self.stepper.wait_seconds - waited,
         )
@@ -212,7 +216,7 @@ class _Collection:
         self.sampler, self.should_stop = sampler, should_stop
         self.episodes: list[FinishedEpisode] = []
         self.preempted = False
-        self.encode_seconds = self.act_seconds = 0.0
+        self.encode_seconds = self.encode_cpu_seconds = self.act_seconds = 0.0
         self.target = sampler.num_steps * sampler.num_envs  # env steps of this rollout
         self.committed = 0  # env steps recorded or in flight
         self.recorded = 0
@@ -254,7 +258,7 @@ class _Collection:
     def record(self, groups: Sequence[int], step: StepBatch) -> None:
         """Store the transitions, bootstrap truncations, drop lost episodes; then decide who goes on."""
         sampler = self.sampler
-        began = time.perf_counter()
+        began, began_cpu = time.perf_counter(), time.process_time()
         with torch.no_grad():
             truncated = np.flatnonzero(step.truncated & ~step.lost)
             final_values = None
@@ -263,6 +267,7 @@ class _Collection:
                 final_values = sampler.policy.value(sampler.policy.encode(final_obs))
             next_features = sampler.policy.encode(step.obs)  # one batched encode over every ready group
         self.encode_seconds += time.perf_counter() - began
+        self.encode_cpu_seconds += time.process_time() - began_cpu
         offset = 0
         for q in groups:
             group = sampler.groups[q]
