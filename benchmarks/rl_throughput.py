@@ -40,7 +40,17 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from _finetune_runs import bench_finetune_config  # noqa: E402
 
-from clear.benchmarking import core_seconds, emit, ideal_rate, json_stdout, machine_info, progress, usable_cores  # noqa: E402
+from clear.benchmarking import (  # noqa: E402
+    busy_share,
+    core_seconds,
+    emit,
+    ideal_rate,
+    json_stdout,
+    machine_cpu,
+    machine_info,
+    progress,
+    usable_cores,
+)
 from clear.platform.sim_host import derive_seed  # noqa: E402
 from clear.rl.buffer import Batch  # noqa: E402
 from pipelines.finetune import FinetuneConfig  # noqa: E402
@@ -178,10 +188,10 @@ def finetune_run(config: FinetuneConfig) -> dict:
 
     from pipelines.finetune import run_finetune
 
-    started, cpu_before = time.perf_counter(), _machine_cpu()
+    started, cpu_before = time.perf_counter(), machine_cpu()
     recipe, _, metrics = run_finetune(config)
     wall = time.perf_counter() - started
-    busy, total = (after - before for after, before in zip(_machine_cpu(), cpu_before, strict=True))
+    cpu_busy = busy_share(cpu_before, machine_cpu())
     client = MlflowClient(tracking_uri=recipe.tracker.uri)
 
     def history(key: str) -> list[float]:
@@ -217,15 +227,8 @@ def finetune_run(config: FinetuneConfig) -> dict:
         "stage_wall_s": wall,
         # Share of this machine's CPU time that was busy over the whole stage (start-up included): near 1,
         # the cores are saturated and only less work per sample (not better scheduling) goes faster.
-        "machine_cpu_busy_over_stage": busy / total if total else None,
+        "machine_cpu_busy_over_stage": cpu_busy,
     }
-
-
-def _machine_cpu() -> tuple[float, float]:
-    """(busy, total) jiffies of all CPUs so far, from /proc/stat (idle and iowait count as not busy)."""
-    fields = [float(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
-    idle = fields[3] + fields[4]
-    return sum(fields) - idle, sum(fields)
 
 
 def paper_ppo_update(repeats: int = 2) -> dict:

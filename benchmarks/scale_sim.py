@@ -1,29 +1,34 @@
-"""The finetune orchestration at paper scale, simulated: 64 simulator actors with a CARLA-like step time.
+"""The finetune orchestration at paper scale, simulated: 64 simulators with a CARLA-like step time.
 
-Each simulator actor hosts one ``LatencyEnv``: its step sleeps a latency drawn from ``--latency`` (no
-CPU used) and returns a fresh uint8 camera observation of ``--obs`` size, so the real transport is
-measured: ``SimulatorHost.step`` -> the Ray actor reply -> ``SimulatorPool.collect`` -> the
-``RolloutSampler``, whose policy reads every byte of the image. Episodes last 20..60 steps (half end
-terminated, half truncated), so autoresets, ``final_obs`` replies and truncation bootstraps happen
-during the measurement; a reset sleeps one step latency.
+Each simulator actor hosts ``--envs-per-actor`` ``LatencyEnv``s (default 2, as two CARLA servers per
+V100; 32 actors = 64 simulators), one group each, stepped concurrently (``parallel_envs``). A step
+sleeps a latency drawn from ``--latency`` (no CPU used) and returns a fresh uint8 camera observation of
+``--obs`` size, so the real transport is measured: ``SimulatorHost.step`` -> the Ray actor reply ->
+``SimulatorPool.collect`` -> the ``RolloutSampler``, whose policy reads every byte of the image.
+Episodes last 20..60 steps (half end terminated, half truncated), so autoresets, ``final_obs`` replies
+and truncation bootstraps happen during the measurement; a reset sleeps one step latency.
 
-A learner group of ``--learners`` Ray Train workers on this machine drives them with the real
-finetune pieces: its slice of a ``SimulatorPool`` (placed by the ``sim`` tag), the double-buffered
-``RolloutSampler`` (2 alternating groups), a small MLP actor-critic on image statistics, and DDP PPO
-updates (gloo). The VLA is left out: its cost lands on the learner GPUs at scale
-(``vla_throughput.py`` measures it).
+A learner group of ``--learners`` Ray Train workers on this machine (default 8, the paper's) drives
+them with the real finetune pieces: its slice of a ``SimulatorPool`` (placed by the ``sim`` tag), the
+``RolloutSampler`` in each collection mode of ``--modes`` (``sync`` lanes, ``completion``-driven; same
+seeds, same work, one after the other), a small MLP actor-critic on image statistics, and DDP PPO
+updates (gloo). The VLA is left out: its cost lands on the learner GPUs at scale (``vla_throughput.py``).
 
 Observation sizes (``--obs``): ``tiny`` = the tiny VLA's camera (64 x 128 x 3, 24 KiB); ``paper`` =
-the paper's 2 x 448 x 448 x 3 tiles (1.2 MB per step). The target (rollout >= 0.9 of ideal) applies to
-``paper``. Latency profiles (``--latency``): ``constant:MS``, or ``carla[:MEAN_MS]`` (default 300 ms
-mean: 1 % of steps stall 2 s, the rest log-normal, sigma 0.3, with the mean that makes the total MEAN_MS).
+the paper's 2 x 448 x 448 x 3 tiles (1.2 MB per step). Latency profiles (``--latency``): ``constant:MS``,
+or ``carla[:MEAN_MS]`` (default 300 ms mean: 1 % of steps stall 2 s, the rest log-normal, sigma 0.3,
+with the mean that makes the total MEAN_MS).
 
-Ideal = sum over actors of steps / (seconds inside env.step/reset), from the actors' own clocks over the
-measured rollouts: what the simulators could do if they never waited for the learner. Prints ONE
-JSON object with one entry per (actors, obs) pair.
+Ideal = sum over actors of envs x steps / (seconds inside env.step/reset), from the actors' own clocks
+over the measured rollouts: what the simulators could do if they never waited for the learner.
+Simulator utilization = env seconds / (simulators x wall), inside the measured rollouts and over the
+whole loop (PPO update included). ``machine_cpu_busy_rank0_window``: the share of this machine's CPU
+busy meanwhile; near 1, the figures are this 2-core box's CPU limit (every learner, actor and Ray
+process shares it), not the collection's. Prints ONE JSON object, one entry per (actors, obs, mode).
 
-    .venv/bin/python benchmarks/scale_sim.py [--actors 64] [--obs tiny paper] [--latency carla:300]
-        [--learners 2] [--steps 32] [--rollouts 2] [--quick]
+    .venv/bin/python benchmarks/scale_sim.py [--actors 32] [--envs-per-actor 2] [--obs paper]
+        [--latency carla:300] [--learners 8] [--steps 64] [--rollouts 2] [--modes sync completion]
+        [--ready-envs 1] [--ready-wait-ms 0] [--quick]
 """
 
 from __future__ import annotations
@@ -44,7 +49,7 @@ import numpy as np  # noqa: E402
 import ray  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
-from clear.benchmarking import emit, json_stdout, machine_info, progress  # noqa: E402
+from clear.benchmarking import busy_share, emit, json_stdout, machine_cpu, machine_info, progress  # noqa: E402
 
 NAME = "scale_sim"
 OBS_SHAPES = {"tiny": (64, 128, 3), "paper": (2, 448, 448, 3)}
@@ -192,7 +197,7 @@ def drive(config: dict, rank: int, world: int, wrap=None, all_reduce=None) -> di
         SimPoolConfig(
             num_actors=actors,
             envs_per_actor=per_actor,
-            groups_per_actor=1,  # one call per actor; its envs step in threads (two CARLA servers per actor)
+            groups_per_actor=per_actor,  # one call per env; an actor's calls run concurrently (parallel_envs)
             parallel_envs=per_actor > 1,
             num_cpus_per_actor=0,
             step_timeout_s=120,
@@ -204,7 +209,13 @@ def drive(config: dict, rank: int, world: int, wrap=None, all_reduce=None) -> di
     ddp_agent = wrap(agent) if wrap is not None else agent
     optimizer = torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5)
     sampler = RolloutSampler(
-        pool, ImageStatsPolicy(agent), config["steps"], rollout_groups=2, collection=CollectionConfig(config["mode"])
+        pool,
+        ImageStatsPolicy(agent),
+        config["steps"],
+        rollout_groups=2,
+        collection=CollectionConfig(
+            config["mode"], ready_envs=config["ready_envs"], ready_wait_s=config["ready_wait_s"]
+        ),
     )
     batch = config["steps"] * config["actors"] * per_actor
     ppo = PPOConfig(total_batch=batch, minibatch=batch // 4)
@@ -214,7 +225,7 @@ def drive(config: dict, rank: int, world: int, wrap=None, all_reduce=None) -> di
         totals = np.zeros(7)
         busy_in_rollouts = 0.0  # simulator seconds inside env.step/reset during the measured rollouts
         timing_before = pool.timing()
-        began = time.perf_counter()
+        began, cpu_before = time.perf_counter(), machine_cpu()
         for _ in range(config["rollouts"]):
             window = pool.timing()
             rollout = sampler.collect()
@@ -239,6 +250,7 @@ def drive(config: dict, rank: int, world: int, wrap=None, all_reduce=None) -> di
                 len(rollout.episodes),
             ]
         loop = time.perf_counter() - began
+        cpu_busy = busy_share(cpu_before, machine_cpu())  # the whole machine: every learner, actor and Ray
         actor_windows = _busy(timing_before, pool.timing())
         # An actor's env seconds sum over its envs, which step concurrently: its rate is envs x steps / env_s.
         ideal = sum(per_actor * steps / env_s for steps, env_s, _ in actor_windows if env_s > 0)
@@ -270,6 +282,7 @@ def drive(config: dict, rank: int, world: int, wrap=None, all_reduce=None) -> di
             "actors_per_learner": float(actors),
             "sim_utilization_rollout": util_rollout,
             "sim_utilization_incl_update": util_loop,
+            "machine_cpu_busy": cpu_busy,
         }
         return summary
     finally:
@@ -296,6 +309,8 @@ def measure(actors: int, obs: str, mode: str, args: argparse.Namespace) -> dict:
         "rollouts": args.rollouts,
         "mode": mode,
         "envs_per_actor": args.envs_per_actor,
+        "ready_envs": args.ready_envs,
+        "ready_wait_s": args.ready_wait_ms / 1000,
     }
     try:
         if args.learners == 0:  # the driver is the one learner (no Ray Train, no DDP): the quick path
@@ -337,6 +352,8 @@ def _report(actors: int, obs: str, mode: str, args: argparse.Namespace, metrics:
     return {
         "setup": {
             "collection_mode": mode,
+            "ready_envs": args.ready_envs if mode == "completion" else None,
+            "ready_wait_ms": args.ready_wait_ms if mode == "completion" else None,
             "simulator_actors": actors,
             "envs_per_actor": args.envs_per_actor,
             "simulators": simulators,
@@ -359,6 +376,9 @@ def _report(actors: int, obs: str, mode: str, args: argparse.Namespace, metrics:
         "obs_mb_per_s_rollout": rollout_rate * obs_bytes / 1e6,
         "sim_utilization_rollout": metrics["sim_utilization_rollout"],
         "sim_utilization_incl_update": metrics["sim_utilization_incl_update"],
+        # Near 1: this machine's cores were saturated (learners, actor replies, Ray), which the cluster's
+        # simulator nodes are not; the utilization is then a CPU limit of this box, not of the collection.
+        "machine_cpu_busy_rank0_window": metrics["machine_cpu_busy"],
         "target": TARGET,
         "meets_target": _meets(args, metrics["sim_utilization_rollout"], rollout_rate / ideal),
         "episodes_ended": int(metrics["episodes_ended"]),
@@ -386,14 +406,18 @@ def _meets(args: argparse.Namespace, utilization: float, over_ideal: float) -> b
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--actors", type=int, nargs="+", default=[64], help="simulator actor counts (paper: 64)")
-    parser.add_argument("--obs", nargs="+", default=["tiny", "paper"], choices=list(OBS_SHAPES))
+    parser.add_argument(
+        "--actors", type=int, nargs="+", default=[32], help="simulator actor counts (paper: 32 V100s x 2 servers)"
+    )
+    parser.add_argument("--obs", nargs="+", default=["paper"], choices=list(OBS_SHAPES))
     parser.add_argument("--latency", default="carla:300", help="constant:MS or carla[:MEAN_MS]")
-    parser.add_argument("--learners", type=int, default=2, help="Ray Train workers (0: the driver learns, no DDP)")
-    parser.add_argument("--steps", type=int, default=32, help="rollout steps per env per update (T)")
+    parser.add_argument("--learners", type=int, default=8, help="Ray Train workers (0: the driver learns, no DDP)")
+    parser.add_argument("--steps", type=int, default=64, help="rollout steps per env per update (T)")
     parser.add_argument("--rollouts", type=int, default=2, help="measured rollouts (after one warm-up)")
-    parser.add_argument("--envs-per-actor", type=int, default=1, help="envs per actor, stepped in threads")
+    parser.add_argument("--envs-per-actor", type=int, default=2, help="envs per actor, one group each, concurrent")
     parser.add_argument("--modes", nargs="+", default=["sync", "completion"], choices=["sync", "completion"])
+    parser.add_argument("--ready-envs", type=int, default=1, help="completion: act once this many envs are ready")
+    parser.add_argument("--ready-wait-ms", type=float, default=0.0, help="completion: longest wait for them")
     parser.add_argument(
         "--quick", action="store_true", help="4 actors, the driver as learner, 20 ms steps, T=24: a smoke run"
     )

@@ -24,6 +24,7 @@ import sys
 import time
 from collections.abc import Iterator
 from importlib import metadata
+from pathlib import Path
 from typing import IO, Any
 
 BENCH_ENV = {
@@ -74,6 +75,23 @@ def usable_cores() -> int:
 def core_seconds() -> float:
     """CPU seconds this process has used so far, summed over its threads (user + system)."""
     return time.process_time()
+
+
+def machine_cpu() -> tuple[float, float]:
+    """(busy, total) CPU jiffies of the whole machine so far, from /proc/stat (idle and iowait are not busy).
+
+    The share busy over a window, ``d(busy) / d(total)``, says whether every core was working: near 1, a
+    run is CPU-bound here and only less work per sample (not better scheduling) makes it faster.
+    """
+    fields = [float(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = fields[3] + fields[4]
+    return sum(fields) - idle, sum(fields)
+
+
+def busy_share(before: tuple[float, float], after: tuple[float, float]) -> float | None:
+    """Share of the machine's CPU time busy between two ``machine_cpu`` readings (None if no time passed)."""
+    total = after[1] - before[1]
+    return (after[0] - before[0]) / total if total > 0 else None
 
 
 def ideal_rate(

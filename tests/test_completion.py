@@ -230,3 +230,14 @@ def test_parallel_envs_step_one_calls_envs_concurrently(parallel):
     overlapped = a_start < b_end and b_start < a_end
     assert overlapped == parallel
     assert pool.actors[0].timing()["steps"] == 2
+
+
+def test_parallel_envs_run_an_actors_group_calls_concurrently(ray_cluster):
+    config = SimPoolConfig(num_actors=1, envs_per_actor=2, groups_per_actor=2, parallel_envs=True)
+    with SimulatorPool(config, lambda index: StampEnv()) as pool:
+        pool.reset(seed=0)
+        for q in range(2):
+            pool.submit_step(q, [np.zeros(1)])
+        batch = pool.collect([0, 1])
+    (a_start, a_end), (b_start, b_end) = (info["ran"] for info in batch.infos)
+    assert a_start < b_end and b_start < a_end  # the two groups' steps overlapped in the one actor

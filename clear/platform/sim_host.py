@@ -21,6 +21,7 @@ Conventions (shared with the pools, see ``clear.platform.sim_pool``):
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -75,7 +76,10 @@ class SimulatorHost:
         self._env_indices = [int(i) for i in env_indices]
         # Step a call's envs concurrently in threads: for envs that wait on a simulator server (two CARLA
         # servers per actor, as in the paper), a call then takes the slowest env's latency, not the sum.
+        # With parallel_envs the pool also runs this host's group calls concurrently (a threaded actor):
+        # the calls touch disjoint envs, and the shared counters take this lock.
         self._threads = ThreadPoolExecutor(len(env_indices)) if parallel_envs and len(env_indices) > 1 else None
+        self._counters = threading.Lock()
         self._envs = [env_factory(i) for i in self._env_indices]
         self.autoreset = bool(autoreset)
         k = len(self._envs)
@@ -155,8 +159,9 @@ class SimulatorHost:
                 results.append(None)
                 continue
             (obs, reward, terminated, truncated, info), seconds = by_slot[k]
-            self._env_seconds += seconds
-            self._steps += 1
+            with self._counters:
+                self._env_seconds += seconds
+                self._steps += 1
             ended = bool(terminated or truncated)
             if ended and self.autoreset:
                 self._episodes[k] += 1
@@ -170,8 +175,9 @@ class SimulatorHost:
                 info = dict(info)
                 info["expert_action"] = self._expert_action(k)
             results.append((obs, float(reward), bool(terminated), bool(truncated), info))
-        self._step_calls += 1
-        self._step_call_seconds += time.perf_counter() - call_started
+        with self._counters:
+            self._step_calls += 1
+            self._step_call_seconds += time.perf_counter() - call_started
         return results
 
     def expert_actions(self, envs: EnvSlots = None) -> list[Any]:
@@ -236,8 +242,9 @@ class SimulatorHost:
     def _reset_env(self, k: int, seed: int | None, options: dict | None) -> tuple[Any, dict]:
         started = time.perf_counter()
         obs, info = self._envs[k].reset(seed=seed, options=options)
-        self._env_seconds += time.perf_counter() - started
-        self._resets += 1
+        with self._counters:
+            self._env_seconds += time.perf_counter() - started
+            self._resets += 1
         info = dict(info)  # never mutate a dict the env may keep
         info["episode_seed"] = seed
         return obs, info

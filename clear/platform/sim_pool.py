@@ -84,8 +84,10 @@ class SimPoolConfig:
     backend: str = "ray"
     # Reset an env as soon as its episode ends (same-step); off, the env waits for reset_envs (episode runner).
     autoreset: bool = True
-    # Step the envs of one call concurrently, in threads: for envs that wait on a simulator server (CARLA:
-    # two servers per actor); highway-env steps in Python under the GIL and gains nothing from it.
+    # Step an actor's envs concurrently: its groups' calls run in parallel (a threaded Ray actor,
+    # max_concurrency = groups_per_actor) and the envs of one call in threads. For envs that wait on a
+    # simulator server (CARLA: two servers per actor, one group each, so neither waits for the other's
+    # step); highway-env steps in Python under the GIL and gains nothing from it.
     parallel_envs: bool = False
 
     def validate(self) -> None:
@@ -142,6 +144,8 @@ class SimulatorPool(ActorRecovery):
             num_gpus=config.num_gpus_per_actor,
             max_restarts=config.max_restarts,
             max_task_retries=0,  # a step must never be silently replayed on a restarted simulator
+            # parallel_envs: the groups' calls run concurrently (each touches only its own envs).
+            max_concurrency=config.groups_per_actor if config.parallel_envs else 1,
         )
         # Handles typed Any: Ray's stubs do not type the methods of an actor class built by ray.remote(Cls).
         self._actors = [

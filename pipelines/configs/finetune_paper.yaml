@@ -26,11 +26,11 @@ policy:
 collection:
   mode: completion      # act on whichever simulators are ready: a 2 s CARLA stall holds only its own envs
 simulators:
-  # 64 simulators as the paper runs them: two CARLA servers per V100, one actor per V100 hosting both and
-  # stepping them concurrently (parallel_envs), so one Ray call per actor step instead of one per server.
+  # 64 simulators as the paper runs them: two CARLA servers per V100, one actor per V100 hosting both, each
+  # server its own group, stepped concurrently (parallel_envs): neither waits for the other's step.
   num_actors: 32
   envs_per_actor: 2
-  groups_per_actor: 1
+  groups_per_actor: 2
   parallel_envs: true
   simulator_resource_per_actor: 0.001   # the V100 tag only pins the node
   num_gpus_per_actor: 1                 # one V100 per actor: its two servers render on it
