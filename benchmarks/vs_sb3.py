@@ -158,22 +158,32 @@ def run_sb3(checkpoint: Path, config, samples: int, vec_env: str, threads: int) 
     }
 
 
-def run_clear(checkpoint: Path, samples: int, root: Path, actors: int, extra: list[str]) -> dict:
-    from _finetune_runs import bench_finetune_config
-
-    from pipelines.finetune import run_finetune
-
-    # NUM_ENVS envs on both sides, whatever the finetune default's shape: 1 actor hosting all of them in 2
-    # alternating groups, or one env per actor; 2 CPUs locally: the learner takes one, the actors share the other.
-    overrides = [*extra, f"simulators.num_actors={actors}", f"simulators.envs_per_actor={NUM_ENVS // actors}"]
+def sb3_shape(actors: int) -> list[str]:
+    """NUM_ENVS envs, whatever the finetune default's shape: 1 actor hosting all of them in 2 alternating
+    groups, or one env per actor; 2 CPUs locally: the learner takes one, the actors share the other."""
+    overrides = [f"simulators.num_actors={actors}", f"simulators.envs_per_actor={NUM_ENVS // actors}"]
     if actors > 1:
-        overrides += [
+        return [
+            *overrides,
             f"cluster.local_resources.sim={actors}",  # one simulator slot per actor on the embedded cluster
             "simulators.groups_per_actor=1",
             f"simulators.num_cpus_per_actor={1 / actors}",
         ]
-    else:
-        overrides += ["simulators.groups_per_actor=2", "simulators.num_cpus_per_actor=1"]
+    return [*overrides, "simulators.groups_per_actor=2", "simulators.num_cpus_per_actor=1"]
+
+
+def run_clear(
+    checkpoint: Path, samples: int, root: Path, actors: int, extra: list[str], shape: list[str] | None = None
+) -> dict:
+    """CLEAR's finetune at ``sb3_shape(actors)`` (or ``shape``: [] keeps the finetune default's), plus ``extra``.
+
+    The simulator shape reported is the one the config resolved to.
+    """
+    from _finetune_runs import bench_finetune_config
+
+    from pipelines.finetune import run_finetune
+
+    overrides = [*extra, *(sb3_shape(actors) if shape is None else shape)]
     config = bench_finetune_config(checkpoint, root, f"vs_sb3_{actors}", samples, overrides)
     started = time.perf_counter()
     recipe, _, metrics = run_finetune(config)
@@ -181,9 +191,10 @@ def run_clear(checkpoint: Path, samples: int, root: Path, actors: int, extra: li
 
     tags = MlflowClient(tracking_uri=recipe.tracker.uri).get_run(recipe.tracker.run_id).data.tags
     return {
-        "simulator_actors": actors,
+        "simulator_actors": config.simulators.num_actors,
         "envs_per_actor": config.simulators.envs_per_actor,
-        "env_processes": actors,
+        "cpus_per_actor": float(config.simulators.num_cpus_per_actor),
+        "env_processes": config.simulators.num_actors,
         "learner_torch_threads": int(tags.get("learner_torch_threads", "0")) or None,
         "samples": int(metrics["samples"]),
         "samples_per_s": float(metrics["sps"]),
