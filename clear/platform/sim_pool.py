@@ -125,7 +125,9 @@ class SimulatorPool(ActorRecovery):
     driver (``clear.platform.stepper``) calls ``submit_step(q, ...)`` / ``wait`` / ``collect([q])`` per
     group instead: since Ray runs an actor's calls in submission order, the actor steps group g+1 while
     the driver handles group g's reply, and the resubmitted group g queues behind it, so the actor never
-    idles between calls. ``clear.platform.sim_recovery`` has the crash semantics with several groups.
+    idles between calls. With ``parallel_envs`` the actor is threaded and runs its groups' calls at the
+    same time instead (in no guaranteed order: they touch disjoint envs, and a reset never overlaps a
+    step). ``clear.platform.sim_recovery`` has the crash semantics with several groups.
     """
 
     def __init__(self, config: SimPoolConfig, env_factory: EnvFactory, simulator_resource: str = "sim"):
