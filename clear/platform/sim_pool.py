@@ -126,8 +126,9 @@ class SimulatorPool(ActorRecovery):
     group instead: since Ray runs an actor's calls in submission order, the actor steps group g+1 while
     the driver handles group g's reply, and the resubmitted group g queues behind it, so the actor never
     idles between calls. With ``parallel_envs`` the actor is threaded and runs its groups' calls at the
-    same time instead (in no guaranteed order: they touch disjoint envs, and a reset never overlaps a
-    step). ``clear.platform.sim_recovery`` has the crash semantics with several groups.
+    same time instead, in no guaranteed order: each call touches only its own envs (a ``reset_envs`` of
+    some envs may run beside a step of others), and the host locks its shared counters.
+    ``clear.platform.sim_recovery`` has the crash semantics with several groups.
     """
 
     def __init__(self, config: SimPoolConfig, env_factory: EnvFactory, simulator_resource: str = "sim"):
