@@ -3,7 +3,6 @@ group-synchronous mode, log-probs of the acting policy, and a slow, killed or hu
 only its own envs (toy env with traceable observations on a two-actor Ray pool)."""
 
 import os
-import signal
 import sys
 import time
 
@@ -13,6 +12,7 @@ import pytest
 import ray.cloudpickle
 import torch
 from gymnasium import spaces
+from test_rollout import KillingPolicy  # pytest puts tests/ on sys.path (no __init__.py, prepend mode)
 
 from clear.config import ConfigError
 from clear.models.acting import VectorPolicy
@@ -66,20 +66,6 @@ class HangingFactory:
 
     def __call__(self, index: int) -> gym.Env:
         return SlowTraceEnv(index, self.hang_at, self.marker)
-
-
-class KillingPolicy(VectorPolicy):
-    """SIGKILLs a simulator process at its ``kill_at``-th encode (mid-rollout)."""
-
-    def __init__(self, agent, pid: int, kill_at: int):
-        super().__init__(agent, np.array([-1.0]), np.array([1.0]))
-        self.pid, self.kill_at, self.calls = pid, kill_at, 0
-
-    def encode(self, observations):
-        self.calls += 1
-        if self.calls == self.kill_at:
-            os.kill(self.pid, signal.SIGKILL)
-        return super().encode(observations)
 
 
 def _pool(hang_at: int = 0, marker: str = "", step_timeout_s: float = 20.0) -> SimulatorPool:

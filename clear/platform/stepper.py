@@ -113,7 +113,7 @@ class _Loop:
     def _collect(self, groups: Sequence[int], timeout_s: float | None = None) -> StepBatch:
         waited = time.perf_counter()
         try:
-            batch = self.pool.collect(groups) if timeout_s is None else self.pool.collect(groups, timeout_s=timeout_s)
+            batch = self.pool.collect(groups, timeout_s=timeout_s)
         finally:
             for q in groups:
                 self._submitted.pop(q, None)
@@ -177,14 +177,11 @@ class ReadyStepper(_Loop):
             in_flight = self._submit(consumer, list(range(self.pool.num_groups)))
             while in_flight:
                 ready, overdue = self._ready(in_flight)
-                if overdue:  # hung past the pool's timeout: collected now, so the pool recovers them
-                    batch = self._collect(overdue, timeout_s=0.0)
-                    consumer.record(overdue, batch)
-                    in_flight = [q for q in in_flight if q not in overdue] + self._submit(consumer, overdue)
-                    continue
-                batch = self._collect(ready)
-                consumer.record(ready, batch)
-                in_flight = [q for q in in_flight if q not in ready] + self._submit(consumer, ready)
+                # Overdue groups (hung past the pool's timeout) are collected without a second wait, so the
+                # pool declares them hung and recovers them at once.
+                groups, timeout_s = (overdue, 0.0) if overdue else (ready, None)
+                consumer.record(groups, self._collect(groups, timeout_s=timeout_s))
+                in_flight = [q for q in in_flight if q not in groups] + self._submit(consumer, groups)
         except BaseException:
             self._drain()
             raise
