@@ -14,6 +14,17 @@ from clear.config import load_config
 from pipelines.finetune import DEFAULT_CONFIG, FinetuneConfig
 
 
+def bench_vla_checkpoint(given: Path | None, root: Path, setup: dict) -> Path:
+    """The VLA checkpoint the benchmark's runs share: ``given``, or a tiny random one saved under ``root``.
+
+    Which one it is goes into the benchmark's ``setup`` (``vla_checkpoint``).
+    """
+    from clear.models.synthetic import save_tiny_random_vla
+
+    setup["vla_checkpoint"] = "tiny random" if given is None else str(given)
+    return given or save_tiny_random_vla(root / "vla.pt")
+
+
 def bench_finetune_config(
     checkpoint: Path, root: Path, name: str, samples: int, overrides: Sequence[str] = ()
 ) -> FinetuneConfig:

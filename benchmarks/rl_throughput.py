@@ -38,7 +38,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from _finetune_runs import bench_finetune_config  # noqa: E402
+from _finetune_runs import bench_finetune_config, bench_vla_checkpoint  # noqa: E402
 
 from clear.benchmarking import (  # noqa: E402
     busy_share,
@@ -290,10 +290,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     with json_stdout(), tempfile.TemporaryDirectory() as folder:
         root = Path(folder)
-        from clear.models.synthetic import save_tiny_random_vla
-
-        checkpoint = args.checkpoint or save_tiny_random_vla(root / "vla.pt")
-        result["setup"]["vla_checkpoint"] = "tiny random" if args.checkpoint is None else str(args.checkpoint)
+        checkpoint = bench_vla_checkpoint(args.checkpoint, root, result["setup"])
         for actors in actors_list:
             config = stage_config(checkpoint, actors, samples, root, extra)
             envs = actors * config.simulators.envs_per_actor

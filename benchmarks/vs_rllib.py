@@ -353,9 +353,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--quick", action="store_true", help="128 samples at batch 64, finetune_default: a smoke run")
     args = parser.parse_args(argv)
     import ray
+    from _finetune_runs import bench_vla_checkpoint
 
     from clear.config import load_config
-    from clear.models.synthetic import save_tiny_random_vla
     from pipelines.finetune import DEFAULT_CONFIG, FinetuneConfig
 
     extra = (["ppo.total_batch=64", "ppo.minibatch=32"] if args.quick else []) + list(args.clear_overrides)
@@ -380,8 +380,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     with json_stdout(), tempfile.TemporaryDirectory() as folder:
         root = Path(folder)
-        checkpoint = args.checkpoint or save_tiny_random_vla(root / "vla.pt")
-        result["setup"]["vla_checkpoint"] = "tiny random" if args.checkpoint is None else str(args.checkpoint)
+        checkpoint = bench_vla_checkpoint(args.checkpoint, root, result["setup"])
         for name in setups:
             actors = SETUPS[name]
             progress(NAME, f"{name}: CLEAR finetune")
