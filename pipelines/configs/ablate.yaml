@@ -13,6 +13,10 @@ pretrain:
     preset: tiny
 finetune:
   total_samples: 20480   # the action_space arms: the same runs as reproduce's top ladder point
+  # Off here: a validation drive of 6 routes takes 50-300 s on 2 CPUs, and the 12 finetunes of reproduce
+  # would spend about 50 drives (over an hour) on learning curves. The verdict is the held-out suites'.
+  validation:
+    every_samples: 0
 tracking:
   tracking_uri: sqlite:///mlflow.db
   experiment: clear
