@@ -4,8 +4,20 @@
 # stages share. The cluster-specific paths are passed on the command line, not written here:
 #   runs_root=/mnt/clear/runs  tracking.tracking_uri=http://<MLflow every node reaches>:5000
 #   pretrain.model.pretrained_path=/mnt/clear/models/InternVL3-1B
-# prep and evaluate have no paper-scale config yet: they run with their defaults.
+# evaluate has no paper-scale config yet: it runs with its defaults, in finetune's env (the paper camera).
+# prep asks for 1 of the shared cluster.simulator_resource per task here (accelerator_type:V100: one task
+# per node); pipelines/prep.py with prep_paper.yaml alone asks for the sim tag (8 per node).
 runs_root: runs
+prep:
+  num_routes: 17600
+  max_steps_per_route: 300
+  sample_every: 1
+  routes_per_task: 8
+  env:
+    suite: train
+    image_width: 896
+    image_height: 448
+    pixels_per_metre: 14.0
 pretrain:
   epochs: 14
   batch_size: 12
@@ -20,6 +32,9 @@ pretrain:
     lora_alpha: 64
     lora_dropout: 0.1
     lora_targets: all-linear
+    image_height: 448
+    image_width: 896
+    num_tiles: 2
   optim:
     lr: 3.0e-5
     weight_decay: 0.1
@@ -45,6 +60,10 @@ finetune:
   policy:
     action_space: waypoint
     init_concentration: 5.0
+  env:
+    image_width: 896
+    image_height: 448
+    pixels_per_metre: 14.0
   collection:
     mode: completion
   simulators:

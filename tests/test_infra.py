@@ -32,6 +32,7 @@ from clear.platform.resource_fit import (
 )
 from pipelines.finetune import FinetuneConfig
 from pipelines.full import FullConfig
+from pipelines.prep import PrepConfig
 from pipelines.pretrain import PretrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,6 +42,7 @@ RAYJOB = ROOT / "infra" / "kuberay" / "rayjob.yaml"
 FULL_PAPER = ROOT / "infra" / "full_paper.yaml"
 FINETUNE_PAPER = ROOT / "pipelines" / "configs" / "finetune_paper.yaml"
 PRETRAIN_PAPER = ROOT / "pipelines" / "configs" / "pretrain_paper.yaml"
+PREP_PAPER = ROOT / "pipelines" / "configs" / "prep_paper.yaml"
 CRD_SCHEMAS = ROOT / "tests" / "data" / "kuberay"
 CLUSTER_FILES = [LAUNCHER, RAYCLUSTER]
 
@@ -181,10 +183,11 @@ def test_full_paper_config_is_the_paper_stage_configs(job_config):
     full = load_config(FullConfig, FULL_PAPER, [])
     finetune = load_config(FinetuneConfig, FINETUNE_PAPER, [])
     pretrain = load_config(PretrainConfig, PRETRAIN_PAPER, [])
+    prep = load_config(PrepConfig, PREP_PAPER, [])
     # Not compared: the paths (runs_root, the inputs the pipeline wires), and the sections the pipeline's
     # stages share (compared below).
     skip = {"runs_root", "cluster", "tracking", "pretrain_checkpoint", "data_dir"}
-    for section, paper in (("finetune", finetune), ("pretrain", pretrain)):
+    for section, paper in (("finetune", finetune), ("pretrain", pretrain), ("prep", prep)):
         ours, theirs = to_dict(getattr(full, section)), to_dict(paper)
         differ = {k: (ours[k], theirs[k]) for k in ours if k not in skip and ours[k] != theirs[k]}
         assert not differ, f"infra/full_paper.yaml's {section} differs from {section}_paper.yaml: {differ}"
@@ -194,6 +197,22 @@ def test_full_paper_config_is_the_paper_stage_configs(job_config):
     # The RayJob changes only paths on top of it.
     assert job_config.runs_root == "/mnt/clear/runs"
     assert job_config.pretrain.model.pretrained_path == "/mnt/clear/models/InternVL3-1B"
+
+
+def test_paper_configs_feed_the_vla_the_papers_two_448_tiles(job_config):
+    from clear.models.vla import internvl3_1b_backbone_config
+
+    tile = internvl3_1b_backbone_config().vision_config.image_size  # InternViT-300M-448px
+    tile = tile[0] if isinstance(tile, (list, tuple)) else tile
+    pretrain = load_config(PretrainConfig, PRETRAIN_PAPER, []).model
+    assert (pretrain.num_tiles, pretrain.image_height, pretrain.image_width) == (2, tile, 2 * tile) == (2, 448, 896)
+    finetune_env = load_config(FinetuneConfig, FINETUNE_PAPER, []).env
+    prep_env = load_config(PrepConfig, PREP_PAPER, []).env
+    for env in (finetune_env, prep_env, job_config.prep.env, job_config.finetune.env, job_config.evaluate.env):
+        assert (env.image_height, env.image_width) == (448, 896)
+        # The local default's view (128 x 64 px at 2 px/m), only sharper: the same metres on screen.
+        assert env.image_width / env.pixels_per_metre == 128 / 2.0
+    assert (job_config.pretrain.model.image_height, job_config.pretrain.model.image_width) == (448, 896)
 
 
 @pytest.mark.parametrize("cluster_file", CLUSTER_FILES, ids=lambda p: p.name)

@@ -28,6 +28,12 @@ ppo:
 policy:
   action_space: waypoint
   init_concentration: 5.0
+# The paper's camera (pretrain_paper.yaml's model: 2 tiles of 448 x 448), over the local default's view:
+# 896 x 448 px at 14 px/m is the same 64 m x 32 m as 128 x 64 at 2 px/m, so only the resolution changes.
+env:
+  image_width: 896
+  image_height: 448
+  pixels_per_metre: 14.0
 collection:
   mode: completion      # act on whichever simulators are ready: a 2 s CARLA stall holds only its own envs
 simulators:

@@ -16,6 +16,11 @@ model:
   lora_alpha: 64
   lora_dropout: 0.1
   lora_targets: all-linear
+  # The paper's camera input: one front image as 2 tiles of 448 x 448 (InternViT-300M-448px, 256 tokens
+  # each after pixel shuffle), so 448 x 896, rendered at that size by prep / finetune (their env).
+  image_height: 448
+  image_width: 896
+  num_tiles: 2
 optim:
   lr: 3.0e-5
   weight_decay: 0.1
