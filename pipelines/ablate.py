@@ -217,6 +217,16 @@ def ladder_and_control(arms: Sequence[Arm]) -> tuple[list[Arm], Arm]:
     return ladder, next(a for a in arms if a.name == REPRODUCE_CONTROL)
 
 
+def run_order(ablation: str, arms: Sequence[Arm]) -> list[Arm]:
+    """The order the arms train and drive in. ``reproduce``: the top ladder point and control first, then
+    the smaller points by budget, largest first. The two findings that need the top budget (CLEAR vs IL,
+    waypoint vs control) have their runs first; an interrupted reproduction re-run resumes from the cache."""
+    if ablation != "reproduce":
+        return list(arms)
+    ladder, control = ladder_and_control(arms)
+    return [ladder[-1], control, *reversed(ladder[:-1])]
+
+
 def check_reproduce(config: AblateConfig, arms: Sequence[Arm]) -> None:
     """What ``reproduce`` needs beyond a valid config, refused before any work (errors name the key)."""
     # In a Ray job a relative results folder would land in Ray's temporary copy of the working dir.
@@ -322,9 +332,11 @@ def run_ablation(
                 reference_runs = reference_arm_runs(read_csv(ref_summary["artifacts"]["results"]), ("IL", "expert"))
         children = Tracker(config.tracking)  # the (arm, seed) runs; ``tracker`` stays on the parent
         runs = []
-        for arm in arms:
+        for arm in run_order(ablation, arms):
             for seed in range(config.ablation.seeds):
                 runs.append(_run_arm_seed(config, ablation, arm, seed, vla, dataset, forced, parent_id, children))
+        position = {arm.name: i for i, arm in enumerate(arms)}
+        runs.sort(key=lambda run: position[run.arm])  # tables in the arms' order (stable: seeds stay in order)
         suites = list(config.evaluate.suites)
         rows = arm_rows(runs, suites, references)
         folder = parent.folder

@@ -25,6 +25,7 @@ from pipelines.ablate import (
     command_provenance,
     git_commit,
     ladder_and_control,
+    run_order,
     main,
     reference_arm_runs,
     report_reproduction,
@@ -66,6 +67,9 @@ def test_reproduce_runs_the_scaling_ladder_configs_plus_control_at_the_top_budge
         "40M",
         "100M",
     ]
+    # The top budget's two arms run first (findings 1 and 2), then the smaller points, largest first.
+    assert [a.name for a in run_order("reproduce", arms)] == ["100M", "control", "40M", "10M"]
+    assert run_order("scaling", arms_of("scaling", config)) == arms_of("scaling", config)
     for mine, theirs in zip(ladder, arms_of("scaling", config), strict=True):
         assert mine.name == theirs.name and mine.columns == theirs.columns
         ours = arm_finetune_config(config, mine, 2, "/x/vla.pt")

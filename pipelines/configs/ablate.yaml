@@ -21,11 +21,13 @@ tracking:
   tracking_uri: sqlite:///mlflow.db
   experiment: clear
 # Each arm is evaluated on both held-out suites (its finetuned policy only); IL and the expert once, as
-# reference rows. Local size: 10 routes per suite spread over it, 1 evaluation seed (3 training seeds per
-# arm give each arm 30 episodes per suite; an episode takes about 10 s here).
+# reference rows. Local size: 5 routes per suite spread over it, 1 evaluation seed (3 training seeds per
+# arm give each arm 15 episodes per suite). Measured: a VLA policy's 10 longest6 routes took about 10 min
+# here (1.3-2.1 km, up to 1,130 steps each when it times out), so 10 routes per suite made the 12 arms'
+# evaluations alone about 2.5 h of a reproduction meant to take about 2 h.
 evaluate:
   seeds: 1
-  route_limit: 10
+  route_limit: 5
 ablation:
   seeds: 3          # training seeds per arm
   scale: 1.0        # multiplies every arm's samples: the ladder keeps its 1 : 4 : 10
