@@ -46,6 +46,8 @@ finetune:
   cpus_per_learner: 4
   max_failures: 3
   checkpoint_every: 20
+  keep_checkpoints: 2
+  mlflow_checkpoint_every: 25
   rollout_groups: 2
   ppo:
     total_batch: 16384

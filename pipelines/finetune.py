@@ -44,7 +44,7 @@ from clear.models.acting import PolicyConfig
 from clear.models.policy_checkpoint import DRIVING_SETTINGS
 from clear.platform import ClusterConfig, SimPoolConfig, connect, shutdown
 from clear.platform.job_paths import check_stage_paths
-from clear.platform.learner_group import export_checkpoint_file, fit_learner_group
+from clear.platform.learner_group import check_retention, export_checkpoint_file, fit_learner_group
 from clear.platform.preemption import PreemptionConfig
 from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
 from clear.platform.stepper import CollectionConfig
@@ -76,6 +76,10 @@ class FinetuneConfig:
     cpus_per_learner: float = 1.0
     max_failures: int = 1  # learner failures Ray Train recovers from (restores the latest checkpoint)
     checkpoint_every: int = 4  # updates between checkpoints (the last update always checkpoints)
+    keep_checkpoints: int | None = 2  # Ray Train checkpoints kept on storage, the latest ones (null: all)
+    # Every n-th checkpoint's policy also goes to MLflow as checkpoints/update_<update> (0: none; the final
+    # policy always goes as checkpoints/finetuned.pt). Each embeds the VLA: GBs apiece at paper scale.
+    mlflow_checkpoint_every: int = 1
     rollout_groups: int = 2  # collection.mode=sync: lanes of env groups per learner that alternate (double-buffered)
     # How the learner steps its simulators: "sync" lanes, or "completion" (act on whichever envs are ready).
     collection: CollectionConfig = field(default_factory=CollectionConfig)
@@ -99,12 +103,14 @@ class FinetuneConfig:
     # Evaluation during finetuning: the validation mini-suite, driven deterministically (val/* in MLflow).
     validation: ValidationConfig = field(default_factory=ValidationConfig)
     # Not part of the identity: the VLA counts by its file's hash (an input), not its path; fault
-    # tolerance, checkpoint spacing and resource reservations change how the run goes, not what it
+    # tolerance, checkpoint spacing and retention and resource reservations change how the run goes, not what it
     # learns (RNG streams derive from seed, rank and update, whatever was checkpointed when).
     IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = (
         "pretrain_checkpoint",
         "max_failures",
         "checkpoint_every",
+        "keep_checkpoints",
+        "mlflow_checkpoint_every",
         "cpus_per_learner",
         "simulators.simulator_resource_per_actor",
         "simulators.num_cpus_per_actor",
@@ -135,6 +141,12 @@ class FinetuneConfig:
                 raise ConfigError(
                     f"config key '{key}': must be >= {0 if key == 'max_failures' else 1}, got {getattr(self, key)}"
                 )
+        check_retention(self.keep_checkpoints)
+        if self.mlflow_checkpoint_every < 0:
+            raise ConfigError(
+                f"config key 'mlflow_checkpoint_every': must be >= 0 (0: the final policy only), "
+                f"got {self.mlflow_checkpoint_every}"
+            )
         if not self.cpus_per_learner > 0:
             raise ConfigError(f"config key 'cpus_per_learner': must be > 0, got {self.cpus_per_learner}")
         self.policy.validate()  # PolicyConfig names its keys 'policy.<key>' itself
@@ -256,6 +268,14 @@ def rollout_diagnostics(agent, rollout, action_names: tuple[str, ...]) -> dict[s
         stats[f"policy/abs_mean_action/{name}"] = float(deterministic[i])
         stats[f"policy/beta_concentration/{name}"] = float(concentration[:, i].mean())
     return stats
+
+
+def to_mlflow(update: int, checkpoint_every: int, mlflow_checkpoint_every: int) -> bool:
+    """Whether a checkpointing update's policy also goes to MLflow: every checkpoint at 1 (the last one
+    included), at n the updates that are multiples of ``checkpoint_every * n``, none at 0."""
+    if mlflow_checkpoint_every <= 1:
+        return mlflow_checkpoint_every == 1
+    return update % (checkpoint_every * mlflow_checkpoint_every) == 0
 
 
 def initial_actor_critic(cfg: FinetuneConfig, feature_dim: int):
@@ -513,9 +533,11 @@ def train_loop_per_worker(loop_config: dict) -> None:
                             vla_payload,
                             extra={k: int(v) for k, v in counters.items()},
                         )
-                        tracker.log_artifact(
-                            Path(folder) / FINETUNED_FILE, artifact_path=f"checkpoints/update_{counters['update']:06d}"
-                        )
+                        if to_mlflow(counters["update"], cfg.checkpoint_every, cfg.mlflow_checkpoint_every):
+                            tracker.log_artifact(
+                                Path(folder) / FINETUNED_FILE,
+                                artifact_path=f"checkpoints/update_{counters['update']:06d}",
+                            )
                         saved = ray.train.Checkpoint.from_directory(folder)
                 ray.train.report({k: float(v) for k, v in metrics.items()}, checkpoint=saved)
             if saved is not None:
@@ -607,6 +629,7 @@ class FinetuneRecipe:
             run_name=self.stage.run_name,  # identity-derived: another config never resumes this run
             storage_path=self.output / "ray_train",
             max_failures=cfg.max_failures,
+            keep_checkpoints=cfg.keep_checkpoints,
         )
 
     def save_checkpoint(self, result) -> Path:

@@ -42,7 +42,7 @@ from clear.envs.open_loop import open_loop_metrics
 from clear.models.vla import VLAConfig
 from clear.platform import ClusterConfig, connect, shutdown
 from clear.platform.job_paths import check_stage_paths
-from clear.platform.learner_group import export_checkpoint_file, fit_learner_group
+from clear.platform.learner_group import check_retention, export_checkpoint_file, fit_learner_group
 from clear.platform.stages import (
     StageOptions,
     StageResult,
@@ -82,6 +82,7 @@ class PretrainConfig:
     use_gpu: bool = False
     cpus_per_worker: float = 1.0
     max_failures: int = 1  # learner failures Ray Train recovers from (restores the latest checkpoint)
+    keep_checkpoints: int | None = 2  # Ray Train checkpoints (one per epoch) kept on storage, the latest (null: all)
     language_weight: float = 0.2  # weight of the language cross-entropy next to the waypoint losses
     seed: int = 0
     model: VLAConfig = field(default_factory=VLAConfig)
@@ -89,8 +90,9 @@ class PretrainConfig:
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     # Not part of the identity: the dataset counts by its content (an input hash), not its path; how
-    # many learner failures to survive and the CPUs a worker reserves do not change what is learned.
-    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("data_dir", "max_failures", "cpus_per_worker")
+    # many learner failures to survive, the CPUs a worker reserves and how many checkpoints stay on
+    # storage do not change what is learned.
+    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("data_dir", "max_failures", "cpus_per_worker", "keep_checkpoints")
 
     def validate(self) -> None:
         for key in ("epochs", "batch_size", "num_workers"):
@@ -99,6 +101,7 @@ class PretrainConfig:
         for key in ("max_failures", "language_weight"):
             if getattr(self, key) < 0:
                 raise ConfigError(f"config key '{key}': must be >= 0, got {getattr(self, key)}")
+        check_retention(self.keep_checkpoints)
         if not self.cpus_per_worker > 0:
             raise ConfigError(f"config key 'cpus_per_worker': must be > 0, got {self.cpus_per_worker}")
         validate_section("model", self.model)
@@ -443,6 +446,7 @@ class PretrainRecipe:
             run_name=self.stage.run_name,  # identity-derived: another config never resumes this run
             storage_path=self.output / "ray_train",
             max_failures=cfg.max_failures,
+            keep_checkpoints=cfg.keep_checkpoints,
         )
 
     def save_checkpoint(self, result) -> Path:

@@ -59,6 +59,16 @@ def test_the_initial_policy_is_drawn_from_the_seed():
     assert torch.equal(first, weights(0)) and not torch.equal(first, weights(1))
 
 
+def test_every_nth_checkpoint_goes_to_mlflow():
+    from pipelines.finetune import to_mlflow
+
+    # checkpoint_every 20: checkpoints at 20, 40, ...; every 25th of them is update 500, 1000, ...
+    logged = [u for u in range(20, 6105, 20) if to_mlflow(u, 20, 25)]
+    assert logged == list(range(500, 6001, 500))
+    assert all(to_mlflow(u, 4, 1) for u in (4, 8, 9))  # 1: every checkpoint, the last (9) too
+    assert not any(to_mlflow(u, 4, 0) for u in (4, 8, 9))  # 0: the final finetuned.pt only
+
+
 def test_paper_config_and_scaling_ladder():
     paper = load_config(FinetuneConfig, PAPER_CONFIG, [])
     # 64 simulators: 32 actors (one per V100) hosting two CARLA servers each, stepped concurrently.
@@ -86,6 +96,8 @@ def test_paper_config_and_scaling_ladder():
         (["collection.max_lead=0.5"], "collection.max_lead"),
         (["policy.action_space=steer"], "policy.action_space"),
         (["preemption.threshold=1.5"], "preemption.threshold"),
+        (["keep_checkpoints=0"], "keep_checkpoints"),
+        (["mlflow_checkpoint_every=-1"], "mlflow_checkpoint_every"),
         (["ppo.minibatch=100"], "minibatch"),
     ],
 )
@@ -123,6 +135,7 @@ def _overrides(root, vla_checkpoint, **extra):
         "ppo.epochs": 2,
         "total_samples": 128,
         "checkpoint_every": 1,
+        "keep_checkpoints": 1,  # a killed learner restarts from the latest: the only one left
         # The shape these tests were written for (1 actor x 4 envs: episodes end within 128 samples);
         # the 2 x 8 local default runs in tests/test_main_jobs.py.
         "simulators.num_actors": 1,
@@ -209,6 +222,10 @@ def test_smoke_finetune_places_by_tag_logs_and_saves_a_policy(smoke_run, ray_clu
     assert _history(recipe, "episode/route_completion")  # untrained policies end episodes within 128 steps
     artifacts = [a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")]
     assert "checkpoints/finetuned.pt" in artifacts and "checkpoints/update_000002" in artifacts
+    assert "checkpoints/update_000001" in artifacts  # mlflow_checkpoint_every 1: every checkpoint
+    # Two updates checkpointed, keep_checkpoints 1: only the latest is left on Ray Train's storage.
+    left = sorted(p for p in (recipe.output / "ray_train").glob("*/checkpoint_*") if p.is_dir())
+    assert len(left) == 1, left
 
     policy, payload = load_policy_checkpoint(final)
     assert payload["extra"]["samples"] == 128 and payload["env"]["anchors_x"] == [5.0, 10.0, 15.0, 20.0]

@@ -13,6 +13,16 @@ from pathlib import Path
 from typing import Any
 
 from clear.atomic import atomic_output
+from clear.config import ConfigError
+
+
+def check_retention(keep_checkpoints: int | None) -> None:
+    """``keep_checkpoints`` must leave the latest checkpoint, which a resumed or restarted run needs."""
+    if keep_checkpoints is not None and keep_checkpoints < 1:
+        raise ConfigError(
+            f"config key 'keep_checkpoints': must be >= 1 (the latest resumes the run) or null (keep all), "
+            f"got {keep_checkpoints}"
+        )
 
 
 def fit_learner_group(
@@ -26,9 +36,13 @@ def fit_learner_group(
     run_name: str,
     storage_path: Path,
     max_failures: int,
+    keep_checkpoints: int | None = None,
 ) -> Any:
-    """Run ``train_loop`` on ``num_workers`` workers, each needing {CPU, learner tag: 1}; the Ray Train result."""
-    from ray.train import FailureConfig, RunConfig, ScalingConfig
+    """Run ``train_loop`` on ``num_workers`` workers, each needing {CPU, learner tag: 1}; the Ray Train result.
+
+    ``keep_checkpoints``: how many of the latest checkpoints stay on storage (None: all). A resumed or
+    restarted run needs only the latest; at paper scale every checkpoint embeds the 1B VLA."""
+    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
     trainer = TorchTrainer(
@@ -38,7 +52,10 @@ def fit_learner_group(
             num_workers=num_workers, use_gpu=use_gpu, resources_per_worker={"CPU": cpus_per_worker, learner_resource: 1}
         ),
         run_config=RunConfig(
-            name=run_name, storage_path=str(storage_path), failure_config=FailureConfig(max_failures=max_failures)
+            name=run_name,
+            storage_path=str(storage_path),
+            failure_config=FailureConfig(max_failures=max_failures),
+            checkpoint_config=CheckpointConfig(num_to_keep=keep_checkpoints),
         ),
     )
     return trainer.fit()

@@ -12,6 +12,8 @@ collection:
   # not stalling: rl_throughput measured completion within noise of sync here (238 vs 225 samples/s).
   mode: sync
 checkpoint_every: 4
+keep_checkpoints: 2          # Ray Train checkpoints left on storage (the latest resumes a run)
+mlflow_checkpoint_every: 1   # every checkpoint's policy to MLflow too (tiny here)
 # gamma, epochs, ent_coef and init_concentration: chosen by the diagnosis on validation routes
 # (results/rl_diagnosis.md). Less exploration noise cut off-road training ends (~80 % -> ~63 %);
 # gamma 0.999 removed the incentive to slow down before a crash. A validation DS gain is NOT shown: the

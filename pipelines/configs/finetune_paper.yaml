@@ -11,6 +11,10 @@ use_gpu: true
 cpus_per_learner: 4
 max_failures: 3
 checkpoint_every: 20
+# Retention: 100M / 16384 = 6,104 updates, 305 checkpoints, each embedding the 1B VLA. Two stay on storage
+# (resume), and every 25th (every 500 updates, ~8.2M samples) also goes to MLflow: 12, plus the final.
+keep_checkpoints: 2
+mlflow_checkpoint_every: 25
 rollout_groups: 2     # collection.mode=sync only
 ppo:
   total_batch: 16384    # T = 16384 / 64 simulators = 256 steps per simulator per update
