@@ -25,10 +25,10 @@ from pipelines.ablate import (
     command_provenance,
     git_commit,
     ladder_and_control,
-    run_order,
     main,
     reference_arm_runs,
     report_reproduction,
+    run_order,
 )
 
 
