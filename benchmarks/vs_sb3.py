@@ -5,9 +5,9 @@ The same task for both sides:
 - the same frozen VLA checkpoint (default: tiny random), whose features [h_t, u_hat] the policy acts on;
 - the residual waypoint action a, with u_wp = clip(u_hat + a);
 - the same PPO settings, read from the finetune default config and written to the JSON (``ppo``):
-  total batch (steps per env x 4), minibatch, epochs, clip (also the value clip), gamma, lambda, lr
-  (constant), entropy and value coefficients, max grad norm, advantage normalisation; a 2-layer tanh MLP
-  of the policy's hidden size. SB3 uses separate policy and value MLPs and a Gaussian policy; ours a
+  total batch (steps per env x 4), minibatch, epochs, clip (the value clip: value_clip, else clip),
+  gamma, lambda, lr (constant), entropy and value coefficients, max grad norm, advantage normalisation;
+  a 2-layer tanh MLP of the policy's hidden size. SB3 uses separate policy and value MLPs and a Gaussian policy; ours a
   shared trunk and a Beta policy.
 
 The same number of env processes on both sides, in two setups (both sides measured in each):
@@ -114,7 +114,8 @@ def sb3_kwargs(config) -> dict:
         "gamma": ppo.gamma,
         "gae_lambda": ppo.gae_lambda,
         "clip_range": ppo.clip,
-        "clip_range_vf": ppo.clip if ppo.clip_value_loss else None,
+        # The value clip's range: value_clip if set, else clip (as clear/rl/ppo.py reads it).
+        "clip_range_vf": (ppo.clip if ppo.value_clip is None else ppo.value_clip) if ppo.clip_value_loss else None,
         "normalize_advantage": ppo.norm_adv,
         "ent_coef": ppo.ent_coef,
         "vf_coef": ppo.vf_coef,
