@@ -14,6 +14,7 @@ from clear.eval.ablation import ArmRun
 from clear.eval.reproduction import (
     action_space,
     clear_vs_il,
+    criterion,
     protocol_checks,
     reproduction_markdown,
     reproduction_record,
@@ -111,6 +112,12 @@ def test_a_ratio_below_one_and_a_half_fails_the_first_finding():
     slower = [{"longest6": [v * 1.2 for v in IL["longest6"]], "bench2drive": [v + 5 for v in IL["bench2drive"]]}] * 3
     finding = clear_vs_il(("CLEAR", _arm("100M", slower)), _ref("IL", IL), None, SUITES)
     assert not finding.holds and [c.name for c in finding.criteria if not c.passed] == ["ds_ratio_longest6"]
+
+
+def test_a_failed_value_is_shown_with_the_digits_that_show_why():
+    # The first real reproduction's ratio, 1.4998: at two decimals its reason read "1.50, needs >= 1.5".
+    failed = criterion("ds_ratio_longest6", 1.4998039772581402, ">= 1.5", lambda v: v >= 1.5)
+    assert not failed.passed and failed.reason == "1.4998, needs >= 1.5"
 
 
 def test_a_finding_that_cannot_be_judged_does_not_hold_and_says_why():
