@@ -67,6 +67,8 @@ def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tmp_path):
             "finetune.total_samples=128",
             "finetune.ppo.total_batch=64",
             "finetune.ppo.minibatch=16",
+            "finetune.simulators.num_actors=1",  # the local default 1 x 8 spends start-up on 128 samples
+            "finetune.simulators.envs_per_actor=4",
             # The learning curve (evaluate's plot) from one short validation route, driven at 0 and 128.
             "finetune.validation.routes=1",
             "finetune.validation.first_route=1",

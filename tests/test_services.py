@@ -2,7 +2,7 @@
 
 One session fixture starts a local Ray head (`ray start --head` on loopback, token auth on, as on a
 real cluster) and an MLflow tracking server on 127.0.0.1, submits ONE tiny `pipelines/ablate.py
-action_space` job (2 arms x 2 training seeds; prep and pretrain shared) with `ray job submit
+action_space` job (2 arms x 1 training seed; prep and pretrain shared) with `ray job submit
 --working-dir .`, and waits for it. Every test below reads that one job: its
 status, its runs and their nesting through the server's REST API, its artifacts downloaded through
 the server, the UI in headless Chromium (`make chromium`), and where its files went. Both services
@@ -38,7 +38,9 @@ BIN = Path(sys.executable).parent  # the venv's `ray`, `mlflow` and `python`
 JOB_TIMEOUT_S = 600
 EXPERIMENT = "clear"  # tracking.experiment's default: where the job's runs go
 SHARED_STAGE_RUNS = ("prep", "pretrain")  # nested under the ablation's parent run, shared by every arm
-ARMS, SEEDS = ("waypoint", "control"), (0, 1)  # one child run per (arm, seed), its finetune + evaluate under it
+# One child run per (arm, seed), its finetune + evaluate under it. One training seed: the (arm, seed) nesting
+# is the same with one, and each more seed costs two finetunes and two evaluations (about 100 s here).
+ARMS, SEEDS = ("waypoint", "control"), (0,)
 # Files a relative default would create (README `make clean`); a job must leave none in the checkout.
 LOCAL_OUTPUTS = ("runs", "mlflow.db", "mlruns", "mlartifacts")
 TINY = (  # the budgets of tests/test_main_jobs.py: the whole pipeline in about a minute
@@ -54,7 +56,7 @@ TINY = (  # the budgets of tests/test_main_jobs.py: the whole pipeline in about 
     "evaluate.suites=[bench2drive]",
     "evaluate.route_limit=1",
     "evaluate.seeds=1",
-    "ablation.seeds=2",
+    "ablation.seeds=1",
 )
 
 

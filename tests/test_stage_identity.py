@@ -362,6 +362,8 @@ TINY_EVALUATE = (
     "evaluate.route_limit=1",
     "evaluate.seeds=1",
     "evaluate.policies.expert=null",
+    "evaluate.policies.IL=null",  # the CLEAR row alone: a stage to reuse or rerun, one episode per run
+    "evaluate.baseline=null",
     "evaluate.video.routes=[]",
     "evaluate.open_loop.enabled=false",
 )
