@@ -19,6 +19,7 @@ import ray.cloudpickle
 from gymnasium import spaces
 
 from clear.config import ConfigError, load_config
+from clear.envs.carla.connection import SimulatorLost
 from clear.platform.cluster import ClusterConfig
 from clear.platform.sim_host import EnvsNotReset, MissingExpertError, SimulatorHost, derive_seed
 from clear.platform.sim_pool import SimPoolConfig, SimulatorPool
@@ -32,6 +33,7 @@ HORIZON = 5  # toy episodes terminate after this many steps
 HANG_ACTION = 99  # makes the toy env hang, to exercise the step timeout
 SLOW_ACTION = 98  # makes one toy step take SLOW_S, to kill an actor while its calls are in flight
 SLOW_S = 1.0
+LOST_ACTION = 97  # makes the toy env raise SimulatorLost, as a CARLA env whose server stopped answering
 SEED_NONE = -1  # obs[0] for an unseeded episode
 
 
@@ -59,6 +61,8 @@ class PlainCounterEnv(gym.Env):
             time.sleep(60)
         if action == SLOW_ACTION:
             time.sleep(SLOW_S)
+        if action == LOST_ACTION:
+            raise SimulatorLost("127.0.0.1:2000", 3, "time-out of 10000ms while waiting for the simulator")
         self._t += 1
         return self._obs(), float(action), self._t >= HORIZON, False, {"t": self._t}
 
@@ -287,6 +291,18 @@ def test_hung_actor_is_restarted_and_reported_lost(ray_cluster, make_pool):
     assert [(e.env_index, e.actor_index) for e in batch.lost_episodes] == [(2, 1), (3, 1)]
     assert "no reply within" in batch.lost_episodes[0].reason
     assert steps_of(batch.obs) == [1, 1, 0, 0]
+    assert steps_of(pool.step([0] * 4).obs) == [2, 2, 1, 1]
+
+
+def test_lost_simulator_server_is_a_crashed_actor_reported_lost(ray_cluster, make_pool):
+    pool = make_pool(max_restarts=1)
+    pool.reset(seed=0)
+    batch = pool.step([0, 0, LOST_ACTION, 0])  # env 2 (actor 1) loses its server
+    assert [(e.env_index, e.actor_index) for e in batch.lost_episodes] == [(2, 1), (3, 1)]
+    assert (
+        "simulator server lost" in batch.lost_episodes[0].reason and "127.0.0.1:2000" in batch.lost_episodes[0].reason
+    )
+    assert steps_of(batch.obs) == [1, 1, 0, 0]  # actor 1 restarted, its envs reset
     assert steps_of(pool.step([0] * 4).obs) == [2, 2, 1, 1]
 
 

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 import ray
 from ray.exceptions import ActorDiedError, ActorUnavailableError, GetTimeoutError, RayActorError
 
+from clear.envs.carla.connection import SimulatorLost
 from clear.platform.pool_layout import PoolLayout
 from clear.platform.sim_host import EnvsNotReset, derive_seed, gcs_actor_field
 from clear.platform.step_batch import EpisodeBook, LostEpisode, Rows
@@ -113,7 +114,7 @@ class ActorRecovery(PoolLayout):
         deadline = time.monotonic() + timeout_s
         try:
             return ray.get(refs, timeout=timeout_s)  # common case: one call, no per-reply overhead
-        except (GetTimeoutError, RayActorError, EnvsNotReset):
+        except (GetTimeoutError, RayActorError, EnvsNotReset, SimulatorLost):
             pass
         remaining = max(0.0, deadline - time.monotonic())
         ready, _ = ray.wait(refs, num_returns=len(refs), timeout=remaining)
@@ -127,6 +128,10 @@ class ActorRecovery(PoolLayout):
                 replies.append(ray.get(ref))
             except EnvsNotReset:
                 replies.append(_Failure("actor was restarted before this call (its envs were never reset)"))
+            except SimulatorLost as error:
+                # The actor's process holds a client of a dead server: kill it (hung) so that Ray restarts
+                # it and its envs connect again, exactly as after a crashed actor.
+                replies.append(_Failure(f"simulator server lost: {error}", hung=True))
             except RayActorError as error:
                 replies.append(_Failure(f"actor died: {type(error).__name__}: {str(error).splitlines()[0]}"))
         return replies
@@ -246,6 +251,10 @@ class ActorRecovery(PoolLayout):
             except ActorUnavailableError as error:  # restart still in progress
                 last_error = error
                 time.sleep(_RESTART_POLL_S)
+            except SimulatorLost as error:  # restarted, but its server did not come back either
+                raise SimulatorUnavailable(
+                    actor_index, f"its simulator server did not come back ({error}) after: {failure.reason}"
+                ) from error
             except ActorDiedError as error:
                 last_error = error
                 if self._is_permanently_dead(actor_index):

@@ -19,9 +19,9 @@ growing by ``backoff_factor`` per retry, capped at ``backoff_max_s``), logging e
 ``SimulatorLost`` after ``retries`` retries. ``tick`` never retries: a tick that timed out may or may not
 have advanced the world, so the episode in flight is gone and ``SimulatorLost`` is raised at once.
 
-``SimulatorLost`` is meant to reach the simulator pool as a crashed actor (its episodes lost, the actor
-restarted). ``clear.platform.sim_recovery`` does not catch it yet, so today a lost CARLA server fails the
-run (the wiring is a follow-up).
+``SimulatorLost`` reaches the simulator pool as a crashed actor: ``clear.platform.sim_recovery`` reports
+that actor's episodes lost, kills it so that Ray restarts it (its envs connect again with back-off), and
+raises ``SimulatorUnavailable`` if the restarted actor's server is still gone.
 
 Traffic Manager. CARLA's Traffic Manager runs inside the client process and binds its own TCP port on the
 client host (CARLA's default 8000), so every client process on one host needs its own
