@@ -22,10 +22,11 @@ import pytest
 from clear.config import ConfigError, StageInputError
 from clear.envs import controller
 from clear.envs.carla import connection, infractions, route_xml, transforms
-from clear.envs.carla.connection import CarlaConnection, CarlaConnectionConfig, SimulatorLost, server_alive
+from clear.envs.carla.connection import CarlaConnection, CarlaConnectionConfig
 from clear.envs.carla.infractions import CarlaInfractions, carla_summary, new_episode_metrics
 from clear.envs.carla.route_xml import LB20_DEFAULT_WEATHER, RouteFileError, load_routes, route_by_id
 from clear.envs.metrics import LB20_COEFFICIENTS, PENALTY_COEFFICIENTS, EpisodeMetrics
+from clear.sim_link import SimulatorLost, server_alive
 
 # --- route files ----------------------------------------------------------------------------------
 

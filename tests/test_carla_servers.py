@@ -29,7 +29,6 @@ import psutil
 import pytest
 
 from clear.config import ConfigError
-from clear.envs.carla.connection import backoff_delay, server_alive
 from clear.platform.carla_servers import (
     PORTS_PER_SERVER,
     REAP_AFTER_KILL_S,
@@ -40,6 +39,7 @@ from clear.platform.carla_servers import (
     port_in_use,
     server_specs,
 )
+from clear.sim_link import backoff_delay, server_alive
 
 ROOT = Path(__file__).resolve().parents[1]
 CARLA_INFRA = ROOT / "infra" / "carla"

@@ -19,12 +19,12 @@ import ray.cloudpickle
 from gymnasium import spaces
 
 from clear.config import ConfigError, load_config
-from clear.envs.carla.connection import SimulatorLost
 from clear.platform.cluster import ClusterConfig
 from clear.platform.sim_host import EnvsNotReset, MissingExpertError, SimulatorHost, derive_seed
 from clear.platform.sim_pool import SimPoolConfig, SimulatorPool
 from clear.platform.sim_recovery import SimulatorUnavailable
 from clear.platform.step_batch import LostEpisode, StepBatch
+from clear.sim_link import SimulatorLost
 
 # Ray workers cannot import this test module (tests/ is not on their path): ship its envs by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])

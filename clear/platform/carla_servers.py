@@ -35,7 +35,7 @@ numbers adapters in its own order, which need not match ``nvidia-smi``'s: check 
 that each server landed on its GPU (``infra/carla/README.md``). Not verified here (no GPU, no CARLA).
 
 Health. A server is healthy when a TCP connect to its rpc port succeeds within ``health_timeout_s``
-(``clear.envs.carla.connection.server_alive``: a plain socket, no ``carla`` import). A new server has
+(``clear.sim_link.server_alive``: a plain socket, no ``carla`` import). A new server has
 ``startup_timeout_s`` to start answering (CARLA takes tens of seconds to load a map); after it answered
 once, ``unhealthy_checks`` failed checks in a row count as a hang. What this cannot see: a process that
 is frozen while its listening socket stays open still passes (the kernel completes the TCP handshake);
@@ -78,7 +78,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from clear.config import ConfigError, error_line, load_config
-from clear.envs.carla.connection import backoff_delay, server_alive
+from clear.sim_link import backoff_delay, server_alive
 
 log = logging.getLogger(__name__)
 

@@ -32,10 +32,10 @@ from typing import TYPE_CHECKING, Any
 import ray
 from ray.exceptions import ActorDiedError, ActorUnavailableError, GetTimeoutError, RayActorError
 
-from clear.envs.carla.connection import SimulatorLost
 from clear.platform.pool_layout import PoolLayout
 from clear.platform.sim_host import EnvsNotReset, derive_seed, gcs_actor_field
 from clear.platform.step_batch import EpisodeBook, LostEpisode, Rows
+from clear.sim_link import SimulatorLost
 
 if TYPE_CHECKING:
     from clear.platform.sim_pool import SimPoolConfig
