@@ -154,13 +154,9 @@ def criterion(name: str, value: Any, rule: str, test: Callable[[Any], bool], mis
         return Criterion(name, value, rule, False, f"cannot be judged: {name} is {value} (not a finite number)")
     if test(value):
         return Criterion(name, value, rule, True)
-    shown = ", ".join(fmt(v) for v in value) if isinstance(value, (list, tuple)) else _failing(value)
+    # A failed scalar with 4 decimals: 1.4998 against ">= 1.5" must not read "1.50" (fmt leaves ints whole).
+    shown = ", ".join(fmt(v) for v in value) if isinstance(value, (list, tuple)) else fmt(value, digits=4)
     return Criterion(name, value, rule, False, f"{shown}, needs {rule}")
-
-
-def _failing(value: float) -> str:
-    """A failed value with 4 decimals: 1.4998 against ">= 1.5" must not read "1.50"."""
-    return fmt(value, digits=4) if isinstance(value, float) else fmt(value)
 
 
 def _field(found: Mapping[str, Any] | None, key: str) -> Any:
