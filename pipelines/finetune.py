@@ -90,7 +90,9 @@ class FinetuneConfig:
     # crash. What it does not: a validation DS gain. The same settings gave val DS 46.0 and 20.8 after
     # 20,480 samples in two runs whose initial policies differed (then unseeded).
     ppo: PPOConfig = field(
-        default_factory=lambda: PPOConfig(total_batch=512, minibatch=128, lr=1e-3, epochs=8, gamma=0.999, ent_coef=0.0)
+        default_factory=lambda: PPOConfig(
+            total_batch=512, minibatch=128, lr=1e-3, lr_schedule="linear", epochs=8, gamma=0.999, ent_coef=0.0
+        )
     )
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(init_concentration=30.0))
     env: DriveEnvConfig = field(default_factory=DriveEnvConfig)  # action_space follows policy.action_space

@@ -1,0 +1,114 @@
+"""Compare finetune variants on the validation route stream, never on the held-out suites (issue #10).
+
+Each variant (a name and finetune overrides) is finetuned at every training seed from the same IL
+checkpoint (finetune stages: a rerun reuses them from the cache), then every finetuned policy and the IL
+plan (zero residual) drive validation routes 0 .. ``--routes`` - 1 deterministically under the
+leaderboard protocol: the finetune stage's validation mini-suite (``clear.eval.validation``), a seed
+stream disjoint from training and from longest6 / bench2drive. Printed as JSON: per variant its per-seed
+DS / RC / SR, the mean, and the paired difference (variant - first variant, and variant - IL) over routes
+with its 95 % bootstrap CI, where a route's value is its mean over training seeds.
+
+    python scripts/validation_ab.py --vla runs/pretrain/latest/vla.pt --seeds 0 1 2 --routes 10 \\
+        --variant constant ppo.lr_schedule=constant --variant linear ppo.lr_schedule=linear \\
+        --common total_samples=20480 validation.every_samples=0
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from clear.envs import DriveEnvFactory  # noqa: E402
+from clear.envs.drive_env import DriveEnvConfig  # noqa: E402
+from clear.eval.aggregate import paired_difference, summarize  # noqa: E402
+from clear.eval.policies import load_acting_policy  # noqa: E402
+from clear.eval.results import EpisodeResult  # noqa: E402
+from clear.eval.validation import VALIDATION_PROTOCOL, VALIDATION_SUITE, ValidationConfig  # noqa: E402
+from clear.platform import SimPoolConfig  # noqa: E402
+from clear.platform.cluster import connect  # noqa: E402
+from clear.platform.episode_runner import EpisodeRunner  # noqa: E402
+from clear.platform.local_pool import build_pool  # noqa: E402
+from pipelines import finetune  # noqa: E402
+
+METRICS = {"DS": "driving_score", "RC": "route_completion", "SR": "success_rate"}
+
+
+def relabel(results: Sequence[EpisodeResult], policy: str, seed: int) -> list[EpisodeResult]:
+    """One finetuned policy's episodes as one training seed of ``policy`` (route means pool the seeds)."""
+    return [dataclasses.replace(r, policy=policy, seed=seed) for r in results]
+
+
+def drive(source: str, label: str, routes: int) -> list[EpisodeResult]:
+    """``source``'s deterministic episodes on the validation mini-suite: the evaluate stage's local pool
+    (one simulator actor, 4 envs in 2 lanes, so the simulators step while the VLA acts)."""
+    env = DriveEnvConfig(suite=VALIDATION_SUITE, protocol=VALIDATION_PROTOCOL)
+    loaded = load_acting_policy(source, env)
+    config = ValidationConfig(routes=routes)
+    pool_config = SimPoolConfig(num_actors=1, envs_per_actor=4, groups_per_actor=2, autoreset=False)
+    pool = build_pool(pool_config, DriveEnvFactory(loaded.env_config))
+    try:
+        return EpisodeRunner(pool, loaded.policy, deterministic=True, policy_name=label).run(config.jobs())
+    finally:
+        pool.close()
+
+
+def difference(a: Sequence[EpisodeResult], b: Sequence[EpisodeResult], metric: str) -> dict[str, float]:
+    d = paired_difference(a, b, metric)
+    return {"mean": round(d.mean, 2), "ci_low": round(d.low, 2), "ci_high": round(d.high, 2), "routes": d.routes}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--vla", required=True, help="the IL checkpoint (pretrain's vla.pt)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--routes", type=int, default=10, help="validation routes (spread over the suite)")
+    parser.add_argument("--variant", nargs="+", action="append", required=True, metavar="NAME [KEY=VALUE ...]")
+    parser.add_argument("--common", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every variant")
+    args = parser.parse_args(argv)
+    names = [v[0] for v in args.variant]
+    if len(set(names)) != len(names):
+        parser.error(f"variant names must be distinct, got {names}")
+
+    checkpoints: dict[str, str] = {}
+    for name, *overrides in args.variant:
+        for seed in args.seeds:
+            argv_ft = [f"pretrain_checkpoint={args.vla}", *args.common, *overrides, f"seed={seed}"]
+            checkpoints[f"{name}_s{seed}"] = str(finetune.main(argv_ft))
+    connect()  # the local Ray the finetunes used (or a new one): the simulator actor runs there
+    episodes = drive(args.vla, "IL", args.routes)
+    for label, path in checkpoints.items():
+        episodes += drive(path, label, args.routes)
+    il = [r for r in episodes if r.policy == "IL"]
+    groups: dict[str, list[EpisodeResult]] = {}
+    report: dict[str, Any] = {"vla": args.vla, "seeds": args.seeds, "routes": args.routes, "variants": {}}
+    report["IL"] = {k: round(summarize(il)[m], 2) for k, m in METRICS.items()}
+    for name, *overrides in args.variant:
+        pooled: list[EpisodeResult] = []
+        per_seed: dict[str, dict[str, float]] = {}
+        for seed in args.seeds:
+            mine = [r for r in episodes if r.policy == f"{name}_s{seed}"]
+            per_seed[str(seed)] = {k: round(summarize(mine)[m], 2) for k, m in METRICS.items()}
+            pooled += relabel(mine, name, seed)
+        groups[name] = pooled
+        table = summarize(pooled)
+        report["variants"][name] = {
+            "overrides": overrides,
+            "per_seed": per_seed,
+            "mean": {k: round(table[m], 2) for k, m in METRICS.items()},
+            "minus_IL_DS": difference(relabel(il, "IL", 0), pooled, "driving_score"),
+        }
+        if name != names[0]:
+            report["variants"][name][f"minus_{names[0]}_DS"] = difference(groups[names[0]], pooled, "driving_score")
+    print(json.dumps(report, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main()
