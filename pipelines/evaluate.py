@@ -43,12 +43,13 @@ from clear.config import (
     ConfigError,
     StageInputError,
     config_hash,
+    config_section,
     parse_stage_command,
     stage_main,
     to_dict,
     validate_section,
 )
-from clear.envs import DriveEnvFactory
+from clear.envs import DriveEnvFactory, route_count
 from clear.envs.drive_env import DriveEnvConfig
 from clear.envs.routes import suite_route_ids, suite_size
 from clear.eval.aggregate import bootstrap_ci, paired_difference, route_means, summarize
@@ -246,7 +247,11 @@ class EvaluateConfig:
                 "(route_limit shortens a suite)"
             )
         self.env.protocol = self.protocol
+        if self.env.backend == "carla":
+            self.env.suite = self.suites[0]  # every suite is driven with env.suite replaced: check the first
         validate_section("env", self.env)
+        if self.env.backend != "highway":
+            check_backend_rows(self)
         validate_section("simulators", self.simulators)
         validate_section("collection", self.collection)
         if self.simulators.autoreset:
@@ -271,7 +276,7 @@ class EvaluateConfig:
     def route_ids(self, suite: str) -> list[int]:
         """The suite's routes, or ``route_limit`` of them spread evenly over it: a suite is ordered by
         scenario family (bench2drive: 10 routes per ability), so the first N would test one family."""
-        ids = suite_route_ids(suite)
+        ids = list(range(route_count(self.env, suite))) if self.env.backend != "highway" else suite_route_ids(suite)
         if self.route_limit is None or self.route_limit >= len(ids):
             return ids
         return [ids[i * len(ids) // self.route_limit] for i in range(self.route_limit)]
@@ -279,6 +284,26 @@ class EvaluateConfig:
     def episode_seed(self, seed_index: int, route_id: int) -> int:
         """The reset seed of a route's ``seed_index``-th evaluation episode: the same for every policy."""
         return derive_seed(self.seed, seed_index, route_id)
+
+
+def check_backend_rows(config: EvaluateConfig) -> None:
+    """What a non-highway backend cannot do here, refused before any work: the privileged expert row and
+    the video (both read highway-env's state), suites without a route file."""
+    backend = config.env.backend
+    for label, source in config.policies.items():
+        if source == EXPERT:
+            raise ConfigError(
+                f"config key 'policies.{label}': the privileged expert exists on the highway backend only, not "
+                f"env.backend {backend!r}; drop the row with policies.{label}=null"
+            )
+    if config.video.routes:
+        raise ConfigError(
+            f"config key 'video.routes': the qualitative video replays highway-env episodes; with env.backend "
+            f"{backend!r} set video.routes=[]"
+        )
+    with config_section("env.carla"):
+        for suite in config.suites:
+            config.env.carla.route_file(suite)
 
 
 class _Progress:

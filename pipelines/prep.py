@@ -102,6 +102,11 @@ class PrepConfig:
                 raise ConfigError(f"config key '{key}': must be >= 1")
         with config_section("env"):
             self.env = make_env_config(self.env)
+        if self.env.backend != "highway":
+            raise ConfigError(
+                f"config key 'env.backend': prep labels its routes with the privileged expert, which exists on the "
+                f"highway backend only, not {self.env.backend!r} (a CARLA expert such as PDM-Lite is not built in)"
+            )
         validate_section("labels", self.labels)
         n_val = _num_val_routes(self)
         if n_val >= self.num_routes:

@@ -26,6 +26,8 @@ from clear.config import (
     stage_main,
     validate_section,
 )
+from clear.envs.carla.connection import CarlaConnectionConfig
+from clear.envs.carla.env import CarlaBackendConfig
 from clear.envs.controller import ControllerConfig
 from clear.envs.drive_env import DriveEnvConfig
 from clear.envs.labels import LabelConfig
@@ -82,6 +84,8 @@ BAD_VALUE: dict[type, tuple[str, str]] = {
     OpenLoopConfig: ("batch_size", "0"),
     VideoConfig: ("scale", "0"),
     AblationConfig: ("seeds", "0"),
+    CarlaBackendConfig: ("servers_per_host", "0"),
+    CarlaConnectionConfig: ("retries", "-1"),
 }
 # Sections that have no value a validator checks (an unknown key in them still fails by its full name).
 UNVALIDATED = {FullConfig, AblateConfig, ControllerConfig, RewardConfig}

@@ -1,14 +1,17 @@
 """Simulator adapters and everything around them: routes, controller g, reward, metrics, expert.
 
 ``clear/Drive-v0`` (highway-env) is registered on import; ``gymnasium.make("clear/Drive-v0", suite=...,
-action_space=...)`` builds it with ``DriveEnvConfig`` keyword overrides.
+action_space=...)`` builds it with ``DriveEnvConfig`` keyword overrides. ``env.backend`` picks the
+simulator for the stages: ``make_env`` and ``DriveEnvFactory`` build ``DriveEnv`` (highway, the embedded
+default) or ``clear.envs.carla.env.CarlaDriveEnv`` (carla: env i of a host on its own server).
 """
 
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium
 
-from clear.envs.drive_env import COMMANDS, DriveEnv, DriveEnvConfig, make_env_config
+from clear.envs.drive_env import BACKENDS, COMMANDS, DriveEnv, DriveEnvConfig, make_env_config, route_count
 
 ENV_ID = "clear/Drive-v0"
 
@@ -16,9 +19,15 @@ if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point="clear.envs.drive_env:DriveEnv", disable_env_checker=True)
 
 
-def make_env(config: DriveEnvConfig | dict | None = None, **overrides) -> DriveEnv:
-    """Build the driving env directly (no gymnasium wrappers), e.g. inside a simulator actor."""
-    return DriveEnv(config, **overrides)
+def make_env(config: DriveEnvConfig | dict | None = None, index: int = 0, **overrides) -> Any:
+    """Build the driving env of ``config.backend`` directly (no gymnasium wrappers), e.g. inside a simulator
+    actor; ``index``: the env's index on its host (a CARLA env's server)."""
+    cfg = make_env_config(config, **overrides)
+    if cfg.backend == "carla":
+        from clear.envs.carla.env import CarlaDriveEnv  # imports carla: only where a CARLA env is built
+
+        return CarlaDriveEnv(cfg, index)
+    return DriveEnv(cfg)
 
 
 @dataclass(frozen=True)
@@ -27,8 +36,18 @@ class DriveEnvFactory:
 
     config: DriveEnvConfig
 
-    def __call__(self, index: int) -> DriveEnv:
-        return DriveEnv(self.config)
+    def __call__(self, index: int) -> Any:
+        return make_env(self.config, index)
 
 
-__all__ = ["COMMANDS", "DriveEnv", "DriveEnvConfig", "DriveEnvFactory", "ENV_ID", "make_env", "make_env_config"]
+__all__ = [
+    "BACKENDS",
+    "route_count",
+    "COMMANDS",
+    "DriveEnv",
+    "DriveEnvConfig",
+    "DriveEnvFactory",
+    "ENV_ID",
+    "make_env",
+    "make_env_config",
+]

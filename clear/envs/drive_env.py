@@ -26,8 +26,9 @@ from highway_env.vehicle.kinematics import Vehicle
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from clear.config import ConfigError, describe_config_error
+from clear.config import ConfigError, config_section, describe_config_error, validate_section
 from clear.envs.camera import EGO_COLOR, WAYPOINT_COLORS, BevCamera
+from clear.envs.carla.env import CarlaBackendConfig
 from clear.envs.controller import (
     ControllerConfig,
     WaypointController,
@@ -36,7 +37,7 @@ from clear.envs.controller import (
     world_to_ego,
 )
 from clear.envs.metrics import EpisodeMetrics, comfort_violations
-from clear.envs.protocol import PROTOCOLS, CollisionLog, contact_events, resolve_contacts
+from clear.envs.protocol import PROTOCOLS, CollisionLog, contact_events, resolve_contacts, route_end
 from clear.envs.reward import RewardConfig, soft_penalties, step_reward
 from clear.envs.roads import RouteGeometry
 from clear.envs.routes import SUITES, RouteSpec, make_route, suite_size
@@ -48,6 +49,7 @@ if TYPE_CHECKING:  # for annotations only: expert_action() imports the expert la
 COMMANDS = ("follow lane", "change left", "change right", "take exit")
 FOLLOW_LANE, CHANGE_LEFT, CHANGE_RIGHT, TAKE_EXIT = range(4)
 ACTION_SPACES = ("waypoint", "control")
+BACKENDS = ("highway", "carla")  # the embedded default (highway-env) | a CARLA server per env (clear.envs.carla)
 PROMPT_CHARSET = string.ascii_letters + string.digits + " .,:;?!-/%()'"
 PROMPT_MAX_LENGTH = 160
 SIGN_PASSED_MARGIN = 8.0  # m past the sign's zone: Bench2Drive's "+ 8 waypoints" (1 m apart) after the junction
@@ -57,7 +59,8 @@ SIGN_PASSED_MARGIN = 8.0  # m past the sign's zone: Bench2Drive's "+ 8 waypoints
 class DriveEnvConfig:
     """Settings of one driving environment (``clear/Drive-v0``)."""
 
-    suite: str = "train"  # route suite: train | validation | longest6 | bench2drive
+    backend: str = "highway"  # simulator: highway (embedded, highway-env) | carla (CarlaDriveEnv, section carla)
+    suite: str = "train"  # route suite: train | validation | longest6 | bench2drive (carla: a carla.route_files key)
     protocol: str = "train"  # episode rules: train (CaRL: collision/off-road end it) | leaderboard (LB2.0)
     route_id: int | None = None  # fixed route; None draws one from the suite at every reset
     action_space: str = "waypoint"  # waypoint (u_wp + controller g) | control (steer, eta)
@@ -80,16 +83,23 @@ class DriveEnvConfig:
     route_deviation_distance: float = 4.0  # metres away from every route lane that end the route
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
+    carla: CarlaBackendConfig = field(default_factory=CarlaBackendConfig)  # read only with backend: carla
 
     def validate(self) -> None:
-        if self.suite not in SUITES:
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"config key 'backend': {self.backend!r} is not one of {', '.join(BACKENDS)}")
+        validate_section("carla", self.carla)  # its own values, checked on every backend
+        if self.backend == "carla":
+            with config_section("carla"):
+                self.carla.route_file(self.suite)  # names the suite when it has no route file
+        elif self.suite not in SUITES:
             raise ConfigError(
                 f"config key 'suite': unknown route suite {self.suite!r}; choose one of {', '.join(SUITES)}"
             )
-        if self.route_id is not None and not 0 <= self.route_id < suite_size(self.suite):
+        size = route_count(self, self.suite)
+        if self.route_id is not None and not 0 <= self.route_id < size:
             raise ConfigError(
-                f"config key 'route_id': {self.route_id} out of range for suite "
-                f"{self.suite!r} (0..{suite_size(self.suite) - 1})"
+                f"config key 'route_id': {self.route_id} out of range for suite {self.suite!r} (0..{size - 1})"
             )
         if self.protocol not in PROTOCOLS:
             raise ConfigError(f"config key 'protocol': {self.protocol!r} is not one of {', '.join(PROTOCOLS)}")
@@ -125,6 +135,38 @@ class DriveEnvConfig:
             )
 
 
+def route_count(config: DriveEnvConfig, suite: str) -> int:
+    """How many routes ``suite`` has on this config's backend (carla: the routes in its route file)."""
+    if config.backend == "carla":
+        from clear.envs.carla.route_xml import load_routes
+
+        with config_section("carla"):
+            return len(load_routes(config.carla.route_file(suite)))
+    return suite_size(suite)
+
+
+def drive_spaces(config: DriveEnvConfig) -> tuple[gym.spaces.Box, gym.spaces.Dict]:
+    """(action space, observation space) of the driving task, the same on every backend."""
+    m = len(config.anchors_x)
+    if config.action_space == "waypoint":
+        low = np.array([-config.lateral_limit] * m + [config.min_speed_command], dtype=np.float32)
+        high = np.array([config.lateral_limit] * m + [config.max_speed_command], dtype=np.float32)
+    else:
+        low, high = -np.ones(2, dtype=np.float32), np.ones(2, dtype=np.float32)
+    n_targets = len(config.target_point_distances)
+    observations = gym.spaces.Dict(
+        {
+            "image": gym.spaces.Box(0, 255, (config.image_height, config.image_width, 3), dtype=np.uint8),
+            "speed": gym.spaces.Box(0.0, 60.0, (1,), dtype=np.float32),
+            "target_points": gym.spaces.Box(-1e4, 1e4, (n_targets, 2), dtype=np.float32),
+            "command": gym.spaces.Discrete(len(COMMANDS)),
+            "speed_limit": gym.spaces.Box(0.0, 60.0, (1,), dtype=np.float32),
+            "prompt": gym.spaces.Text(PROMPT_MAX_LENGTH, min_length=1, charset=PROMPT_CHARSET),
+        }
+    )
+    return gym.spaces.Box(low, high, dtype=np.float32), observations
+
+
 def make_env_config(config: DriveEnvConfig | dict | None = None, **overrides: Any) -> DriveEnvConfig:
     """A validated DriveEnvConfig from a config object, a dict and/or keyword overrides."""
     base = OmegaConf.structured(config if isinstance(config, DriveEnvConfig) else DriveEnvConfig)
@@ -153,29 +195,20 @@ class DriveEnv(gym.Env):
             raise ValueError(f"render_mode {render_mode!r} not supported (only 'rgb_array')")
         self.render_mode = render_mode
         cfg = self.config
+        if cfg.backend != "highway":  # the expert, labels and BEV camera read highway-env's state
+            raise ConfigError(
+                f"config key 'backend': DriveEnv is the highway backend, got {cfg.backend!r}; CARLA envs are "
+                "built by clear.envs.make_env / DriveEnvFactory, and the privileged expert (prep's labels, the "
+                "evaluate stage's expert row) exists on highway only"
+            )
         self.metadata = {**self.metadata, "render_fps": cfg.policy_frequency}
         self.frames_per_step = cfg.simulation_frequency // cfg.policy_frequency
         self.sim_dt = 1.0 / cfg.simulation_frequency
         self.step_dt = 1.0 / cfg.policy_frequency
         self.anchors_x = np.asarray(cfg.anchors_x, dtype=float)
-        m = len(self.anchors_x)
-        if cfg.action_space == "waypoint":
-            low = np.array([-cfg.lateral_limit] * m + [cfg.min_speed_command], dtype=np.float32)
-            high = np.array([cfg.lateral_limit] * m + [cfg.max_speed_command], dtype=np.float32)
-        else:
-            low, high = -np.ones(2, dtype=np.float32), np.ones(2, dtype=np.float32)
-        self.action_space: gym.spaces.Box = gym.spaces.Box(low, high, dtype=np.float32)
-        n_targets = len(cfg.target_point_distances)
-        self.observation_space = gym.spaces.Dict(
-            {
-                "image": gym.spaces.Box(0, 255, (cfg.image_height, cfg.image_width, 3), dtype=np.uint8),
-                "speed": gym.spaces.Box(0.0, 60.0, (1,), dtype=np.float32),
-                "target_points": gym.spaces.Box(-1e4, 1e4, (n_targets, 2), dtype=np.float32),
-                "command": gym.spaces.Discrete(len(COMMANDS)),
-                "speed_limit": gym.spaces.Box(0.0, 60.0, (1,), dtype=np.float32),
-                "prompt": gym.spaces.Text(PROMPT_MAX_LENGTH, min_length=1, charset=PROMPT_CHARSET),
-            }
-        )
+        self.action_space: gym.spaces.Box
+        self.observation_space: gym.spaces.Dict
+        self.action_space, self.observation_space = drive_spaces(cfg)
         self.camera = BevCamera(cfg.image_width, cfg.image_height, cfg.pixels_per_metre)
         self.controller = WaypointController(cfg.controller)
         self.spec_route: RouteSpec | None = None
@@ -325,20 +358,13 @@ class DriveEnv(gym.Env):
         )
         if off_road and cfg.protocol == "leaderboard":
             self.controller.reset()  # the ego was put back on its lane: no stale steering state
-        if termination is not None:
-            pass  # train protocol: the collision / excursion ends the episode
-        elif not on_route and self._distance_to_route(ego.position) > cfg.route_deviation_distance:
-            self.metrics.add_infraction("route_deviation")
-            termination = "route_deviation"
-        elif self.metrics.completed:
-            termination = "route_completed"
-        elif self.time - self._last_progress_gain_time > cfg.blocked_timeout_s:
-            self.metrics.add_infraction("blocked")
-            termination = "blocked"
-        truncated = termination is None and self.time >= spec.time_limit
-        if truncated:
-            self.metrics.add_infraction("timeout")
-            termination = "timeout"
+        truncated = False
+        if termination is None:  # else (train protocol) the collision / excursion ends the episode
+            deviated = not on_route and self._distance_to_route(ego.position) > cfg.route_deviation_distance
+            stalled = self.time - self._last_progress_gain_time
+            termination, truncated = route_end(
+                self.metrics, deviated, stalled, cfg.blocked_timeout_s, self.time, spec.time_limit
+            )
 
         recent = self.metrics
         violations = comfort_violations(np.array(recent.speeds[-5:]), np.array(recent.headings[-5:]), self.step_dt)

@@ -133,3 +133,25 @@ def contact_events(
         metrics.add_infraction("collision_layout")
         return "off_road", True
     return None, False
+
+
+def route_end(
+    metrics: EpisodeMetrics, deviated: bool, stalled_s: float, blocked_timeout_s: float, time: float, time_limit: float
+) -> tuple[str | None, bool]:
+    """The route-ending rules of every protocol and backend, in order: a route deviation, completion,
+    blocked (no progress for ``blocked_timeout_s``), then the time limit, the one truncation.
+
+    Records the infraction that ends the route; returns (termination or None, truncated).
+    """
+    if deviated:
+        metrics.add_infraction("route_deviation")
+        return "route_deviation", False
+    if metrics.completed:
+        return "route_completed", False
+    if stalled_s > blocked_timeout_s:
+        metrics.add_infraction("blocked")
+        return "blocked", False
+    if time >= time_limit:
+        metrics.add_infraction("timeout")
+        return "timeout", True
+    return None, False

@@ -1,0 +1,495 @@
+"""``CarlaDriveEnv``: the same driving task as ``clear/Drive-v0``, on a CARLA server (the real-scale backend).
+
+Why one task on two simulators: the VLA, the residual policy, the rollout engine and the evaluate stage
+read the observation ``Dict`` and write the action ``Box`` that ``DriveEnv`` defines, and score episodes with
+``EpisodeMetrics``. This env keeps all of that, so ``env.backend: carla`` switches a stage without a code
+change (``clear.envs.DriveEnvFactory``). What is CARLA's here: the world (one server per env, synchronous at
+a fixed step, ``CarlaConnection``), the route (a Leaderboard route file, densified along the map's lanes),
+the ego's camera, collision and lane-invasion sensors, and the Traffic Manager's background vehicles.
+
+Shared with ``DriveEnv`` unchanged: the observation and action spaces, the waypoint controller g (pure
+pursuit + speed PID in the CARLA world, whose handedness matches highway-env's: ``transforms``), the reward
+(delta RC x soft penalties - P, ``reward.py``), the episode rules by ``protocol`` and the scoring
+(``EpisodeMetrics`` + ``infractions.carla_summary`` for the LB2.0 penalties highway-env lacks).
+
+Episode rules. Progress is the ego's arc length along the dense route (never decreasing); ``train``
+(CaRL) ends the episode at a collision or on leaving the driving lanes, ``leaderboard`` counts each
+collision event (LB2.0's de-duplication) and drives on. Both end it at route completion, at a route
+deviation (farther than ``route_deviation_distance`` from the route, LB's ``InRouteTest``), when blocked
+(no progress for ``blocked_timeout_s``) and at the route's time limit (``seconds_per_metre`` x length +
+``initial_seconds``: Leaderboard 1.0's route timeout, 0.8 s/m + 5 s). Red lights and stop signs are NOT
+detected here: they need the map's trigger volumes (scenario_runner's ``RunningRedLightTest`` /
+``RunningStopTest``); ``CarlaInfractions.event`` counts them once such a criterion reports them.
+
+Not verified here (no CARLA server on the development machine): everything that talks to a server. The
+tests drive this env against a fake ``carla`` module that implements the calls it makes.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import math
+import queue
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from clear.config import ConfigError, config_section, validate_section
+from clear.envs.carla.connection import CarlaConnection, CarlaConnectionConfig
+from clear.envs.carla.infractions import (
+    CarlaInfractions,
+    carla_summary,
+    crossed_road_edge,
+    lane_flags,
+    new_episode_metrics,
+)
+from clear.envs.carla.route_plan import DenseRoute, RoutePlanner, global_route_planner
+from clear.envs.carla.route_xml import CarlaRoute, load_routes, route_by_id
+from clear.envs.carla.transforms import eta_to_pedals, steer_angle_to_carla, world_to_ego
+from clear.envs.controller import WaypointController
+from clear.envs.metrics import comfort_violations
+from clear.envs.protocol import route_end
+from clear.envs.reward import soft_penalties, step_reward
+
+log = logging.getLogger(__name__)
+
+SENSOR_WAIT_S = 10.0  # longest wait for the camera frame of a tick [s]
+LEAD_HALF_WIDTH = 1.8  # a vehicle ahead within this lateral distance [m] is the lead for the TTC factor
+
+
+@dataclass
+class CarlaBackendConfig:
+    """The CARLA side of ``DriveEnvConfig`` (``env.carla``): servers, route files, ego, traffic, timing."""
+
+    connection: CarlaConnectionConfig = field(default_factory=CarlaConnectionConfig)
+    # Env i of a simulator host talks to the server at connection.port + (i % servers_per_host) * port_stride:
+    # clear.platform.carla_servers' layout (N servers per host, ports N apart) with one env per server.
+    servers_per_host: int = 1
+    port_stride: int = 4
+    # Suite name -> Leaderboard route file (1.0 or 2.0 XML); route_id indexes the file's routes in order.
+    route_files: dict[str, str] = field(default_factory=dict)
+    ego_blueprint: str = "vehicle.lincoln.mkz_2020"  # the leaderboard's ego
+    camera_fov: float = 100.0  # front RGB camera [deg]
+    camera_position: list[float] = field(default_factory=lambda: [1.3, 0.0, 2.3])  # x fwd, y right, z up [m]
+    background_vehicles: int = 0  # Traffic Manager autopilot vehicles spawned at the map's spawn points
+    route_resolution: float = 1.0  # dense route spacing [m] (the leaderboard's interpolate_trajectory: 1 m)
+    route_deviation_distance: float = 30.0  # LB InRouteTest's off-route distance [m]
+    seconds_per_metre: float = 0.8  # Leaderboard 1.0 route timeout
+    initial_seconds: float = 5.0
+
+    def validate(self) -> None:
+        validate_section("connection", self.connection)
+        if self.servers_per_host < 1:
+            raise ConfigError(f"config key 'servers_per_host': must be >= 1, got {self.servers_per_host}")
+        if self.port_stride < 2:
+            raise ConfigError(f"config key 'port_stride': must be >= 2 (rpc and streaming), got {self.port_stride}")
+        top = self.connection.port + (self.servers_per_host - 1) * self.port_stride + 1
+        if top > 65535:
+            raise ConfigError(f"config key 'servers_per_host': ports run past 65535 (up to {top})")
+        for key in ("camera_fov", "route_resolution", "route_deviation_distance", "seconds_per_metre"):
+            if not getattr(self, key) > 0:
+                raise ConfigError(f"config key '{key}': must be > 0, got {getattr(self, key)}")
+        if self.initial_seconds < 0 or self.background_vehicles < 0:
+            raise ConfigError("config keys 'initial_seconds' and 'background_vehicles' must be >= 0")
+        if len(self.camera_position) != 3:
+            raise ConfigError(f"config key 'camera_position': needs x, y, z, got {self.camera_position}")
+
+    def route_file(self, suite: str) -> str:
+        if suite not in self.route_files:
+            known = ", ".join(sorted(self.route_files)) or "none"
+            raise ConfigError(f"config key 'route_files': no route file for suite {suite!r} (configured: {known})")
+        return self.route_files[suite]
+
+    def connection_for(self, index: int) -> CarlaConnectionConfig:
+        """The connection of env ``index`` on its host: its own server (and Traffic Manager) port."""
+        offset = (index % self.servers_per_host) * self.port_stride
+        connection = CarlaConnectionConfig(**{**self.connection.__dict__})
+        connection.port += offset
+        connection.traffic_manager_port += offset
+        return connection
+
+
+def import_carla() -> Any:
+    try:
+        return importlib.import_module("carla")
+    except ImportError as error:
+        raise ImportError("env.backend 'carla' needs the CARLA client: pip install 'clear-rl[carla]'") from error
+
+
+class CarlaDriveEnv(gym.Env):
+    """``DriveEnv``'s task on CARLA. ``config``: a validated ``DriveEnvConfig`` with ``backend: carla``."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+
+    def __init__(
+        self,
+        config: Any,
+        index: int = 0,
+        *,
+        carla_module: Any = None,
+        route_planner: RoutePlanner | None = None,
+        connection: CarlaConnection | None = None,
+    ):
+        from clear.envs.drive_env import drive_spaces  # the spaces DriveEnv defines, shared
+
+        self.config = config
+        self.backend: CarlaBackendConfig = config.carla
+        validate_section("carla", self.backend)
+        self.carla = carla_module if carla_module is not None else import_carla()
+        self._plan: RoutePlanner = route_planner or self._global_route_planner
+        self.connection = connection or CarlaConnection(self.backend.connection_for(index))
+        self.ticks_per_step = self.connection.config.ticks_per_step(config.policy_frequency)
+        self.tick_dt = self.connection.config.fixed_delta_seconds
+        self.step_dt = 1.0 / config.policy_frequency
+        self.anchors_x = np.asarray(config.anchors_x, dtype=float)
+        self.action_space: gym.spaces.Box
+        self.action_space, self.observation_space = drive_spaces(config)
+        with config_section("carla"):
+            self.routes = load_routes(self.backend.route_file(config.suite))
+        self.controller = WaypointController(config.controller)
+        self._actors: list[Any] = []
+        self._sensors: list[Any] = []
+        self.route: CarlaRoute | None = None
+        self.done = False
+
+    def _global_route_planner(self, world_map: Any, keypoints: np.ndarray, resolution: float) -> list:
+        return global_route_planner(self.carla, world_map, keypoints, resolution)
+
+    # -- episode setup ---------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._destroy_actors()
+        options = options or {}
+        route_id = options.get("route_id", self.config.route_id)
+        if route_id is None:
+            route = self.routes[int(self.np_random.integers(0, len(self.routes)))]
+        else:
+            route = self.routes[int(route_id)] if isinstance(route_id, int) else route_by_id(self.routes, route_id)
+        self.route = route
+        world = self._world_for(route.town)
+        # The route's first weather key; LB1.0 without <weather> drives CARLA's default WeatherParameters(),
+        # as the LB1.0 route parser does. LB2.0's weather changes along the route are not followed.
+        world.set_weather(self.carla.WeatherParameters(**(route.weathers[0].as_dict() if route.weathers else {})))
+        self.map = world.get_map()
+        self.dense = DenseRoute.from_waypoints(self._plan(self.map, route.waypoints, self.backend.route_resolution))
+        self.ego = self._spawn_ego(world)
+        self._spawn_sensors(world)
+        self._spawn_traffic(world)
+        self.max_steer_deg = float(self.ego.get_physics_control().wheels[0].max_steer_angle)
+        self.time = 0.0
+        self.progress = 0.0
+        self._last_progress_gain_time = 0.0
+        self.time_limit = self.backend.seconds_per_metre * self.dense.length + self.backend.initial_seconds
+        self.metrics = new_episode_metrics(self.dense.length, self.step_dt, self.config.protocol)
+        self.infractions = CarlaInfractions(self.metrics)
+        self.controller.reset()
+        self.last_command: np.ndarray | None = None
+        self.done = False
+        frame = self.connection.tick()  # sensors deliver from the first tick on
+        self._image = self._camera_image(frame)
+        self._drain_events()  # contacts while spawning are not the policy's
+        return self._observation(), self._info()
+
+    def _world_for(self, town: str) -> Any:
+        world = self.connection.connect()
+        name = str(world.get_map().name)
+        if name.split("/")[-1] != town:
+            world = self.connection.load_world(town)
+        return world
+
+    def _spawn_ego(self, world: Any) -> Any:
+        carla = self.carla
+        blueprint = world.get_blueprint_library().find(self.backend.ego_blueprint)
+        blueprint.set_attribute("role_name", "hero")
+        start, ahead = self.dense.points[0], self.dense.points[min(1, len(self.dense.points) - 1)]
+        yaw = math.degrees(math.atan2(ahead[1] - start[1], ahead[0] - start[0]))
+        z = float(self.route.waypoints[0][2]) + 0.5 if self.route is not None else 0.5
+        transform = carla.Transform(carla.Location(x=float(start[0]), y=float(start[1]), z=z), carla.Rotation(yaw=yaw))
+        ego = world.spawn_actor(blueprint, transform)
+        self._actors.append(ego)
+        return ego
+
+    def _spawn_sensors(self, world: Any) -> None:
+        carla, cfg = self.carla, self.config
+        library = world.get_blueprint_library()
+        camera_bp = library.find("sensor.camera.rgb")
+        camera_bp.set_attribute("image_size_x", str(cfg.image_width))
+        camera_bp.set_attribute("image_size_y", str(cfg.image_height))
+        camera_bp.set_attribute("fov", str(self.backend.camera_fov))
+        x, y, z = self.backend.camera_position
+        mount = carla.Transform(carla.Location(x=x, y=y, z=z), carla.Rotation())
+        self._images: queue.Queue = queue.Queue()
+        self._collisions: list[Any] = []
+        self._invasions: list[Any] = []
+        camera = world.spawn_actor(camera_bp, mount, attach_to=self.ego)
+        camera.listen(self._images.put)
+        collision = world.spawn_actor(library.find("sensor.other.collision"), carla.Transform(), attach_to=self.ego)
+        collision.listen(self._collisions.append)
+        invasion = world.spawn_actor(library.find("sensor.other.lane_invasion"), carla.Transform(), attach_to=self.ego)
+        invasion.listen(self._invasions.append)
+        self._sensors = [camera, collision, invasion]
+
+    def _spawn_traffic(self, world: Any) -> None:
+        count = self.backend.background_vehicles
+        if count == 0:
+            return
+        manager = self.connection.client.get_trafficmanager(self.connection.config.traffic_manager_port)
+        manager.set_synchronous_mode(True)
+        manager.set_random_device_seed(int(self.np_random.integers(0, 2**31 - 1)))
+        blueprints = [b for b in world.get_blueprint_library().filter("vehicle.*")]
+        spawn_points = list(self.map.get_spawn_points())
+        start = self.dense.points[0]
+        spawn_points = [p for p in spawn_points if math.hypot(p.location.x - start[0], p.location.y - start[1]) > 10.0]
+        order = self.np_random.permutation(len(spawn_points))
+        for i in order[:count]:
+            blueprint = blueprints[int(self.np_random.integers(0, len(blueprints)))]
+            blueprint.set_attribute("role_name", "background")
+            vehicle = world.try_spawn_actor(blueprint, spawn_points[int(i)])
+            if vehicle is not None:
+                vehicle.set_autopilot(True, self.connection.config.traffic_manager_port)
+                self._actors.append(vehicle)
+
+    # -- stepping ---------------------------------------------------------------------------------------
+    def step(self, action: Any):
+        if self.route is None:
+            raise RuntimeError("call reset() before step()")
+        if self.done:
+            raise RuntimeError("episode is over: call reset() before step()")
+        a = self._validate_action(action)
+        cfg = self.config
+        position, heading, _ = self._pose()
+        if cfg.action_space == "waypoint":
+            self.controller.set_command(self.anchors_x, a[:-1], a[-1], position, heading)
+            self.last_command = a.copy()
+        start = position.copy()
+        collided = False
+        frame = 0
+        for _ in range(self.ticks_per_step):
+            position, heading, speed = self._pose()
+            if cfg.action_space == "waypoint":
+                steer, eta = self.controller.control(position, heading, speed, self.tick_dt)
+            else:
+                steer, eta = float(a[0]), float(a[1])
+            throttle, brake = eta_to_pedals(eta)
+            carla_steer = steer_angle_to_carla(steer * cfg.controller.max_steer, self.max_steer_deg)
+            self.ego.apply_control(self.carla.VehicleControl(throttle=throttle, steer=carla_steer, brake=brake))
+            frame = self.connection.tick()
+            self.time += self.tick_dt
+            location = self._location()
+            self.infractions.tick(self.time, location)
+            collided |= self._count_collisions(location)
+            if collided and cfg.protocol == "train":
+                break
+        self._image = self._camera_image(frame)
+        return self._transition(start, collided)
+
+    def _validate_action(self, action: Any) -> np.ndarray:
+        array = np.asarray(action, dtype=np.float64)
+        if array.shape != self.action_space.shape:
+            raise ValueError(
+                f"action has shape {array.shape}, expected {self.action_space.shape} for the "
+                f"{self.config.action_space!r} action space"
+            )
+        if not np.all(np.isfinite(array)):
+            raise ValueError(f"action contains NaN or infinite values: {array.tolist()}")
+        return np.clip(array, self.action_space.low, self.action_space.high)
+
+    def _count_collisions(self, location: np.ndarray) -> bool:
+        """Count this tick's collision events (LB2.0 de-duplication); True if one was an infraction."""
+        events, self._collisions[:] = list(self._collisions), []
+        speed = self._pose()[2]
+        counted = False
+        for event in events:
+            other = event.other_actor
+            name = self.infractions.collision(int(other.id), str(other.type_id), self.time, location, speed)
+            counted |= name is not None
+        return counted
+
+    def _transition(self, start: np.ndarray, collided: bool):
+        cfg, backend = self.config, self.backend
+        position, heading, speed = self._pose()
+        candidate, off_route = self.dense.project(position, self.progress)
+        previous = self.progress
+        if candidate > self.progress + 0.01:
+            self.progress = min(candidate, self.dense.length)
+            self._last_progress_gain_time = self.time
+        self.metrics.progress = self.progress
+        delta_rc = (self.progress - previous) / self.dense.length
+        lane = self.map.get_waypoint(
+            self._carla_location(), project_to_road=False, lane_type=self.carla.LaneType.Driving
+        )
+        invaded = [m for e in self._invasions for m in e.crossed_lane_markings]
+        self._invasions[:] = []
+        on_lane = lane is not None
+        on_route_lane = on_lane and (int(lane.road_id), int(lane.lane_id)) in self.dense.lanes_near(self.progress)
+        on_route, off_road = lane_flags(on_route_lane, on_lane, cfg.protocol)
+        speed_limit = float(self.ego.get_speed_limit()) / 3.6
+        traffic, background = self._traffic_speeds(position, heading)
+        self.metrics.record_step(
+            speed,
+            heading,
+            float(np.linalg.norm(position - start)),
+            on_route,
+            speed_limit,
+            traffic,
+            background,
+            off_road=off_road,
+        )
+        termination: str | None = None
+        penalised = collided
+        if cfg.protocol == "train" and collided:
+            termination = "collision"
+        elif off_road:  # train only (lane_flags): CaRL ends the episode on leaving the road
+            self.metrics.add_infraction("collision_layout")
+            termination, penalised = "off_road", True
+        truncated = False
+        if termination is None:
+            deviated = off_route > backend.route_deviation_distance
+            stalled = self.time - self._last_progress_gain_time
+            termination, truncated = route_end(
+                self.metrics, deviated, stalled, cfg.blocked_timeout_s, self.time, self.time_limit
+            )
+        comfortable = not comfort_violations(
+            np.array(self.metrics.speeds[-5:]), np.array(self.metrics.headings[-5:]), self.step_dt
+        )[-1:].any()
+        lateral = self._lane_centre_offset(lane, position) if lane is not None else 0.0
+        penalties = soft_penalties(
+            cfg.reward, speed, speed_limit, self._time_to_collision(position, heading, speed), lateral, comfortable
+        )
+        reward = step_reward(cfg.reward, delta_rc, penalties, penalised)
+        terminated = termination is not None and not truncated
+        self.done = terminated or truncated
+        info = self._info()
+        info["soft_penalties"] = penalties.__dict__.copy()
+        info["delta_route_completion"] = delta_rc
+        info["crossed_road_edge"] = crossed_road_edge(invaded)
+        if self.done:
+            assert termination is not None
+            metrics = carla_summary(self.metrics, termination)
+            metrics["ability_success"] = bool(metrics["success"])  # no per-ability rule on CARLA routes yet
+            info["episode_metrics"] = metrics
+        return self._observation(), reward, terminated, bool(truncated), info
+
+    # -- state -----------------------------------------------------------------------------------------
+    def _pose(self) -> tuple[np.ndarray, float, float]:
+        """(world x, y), heading [rad] (= radians(yaw): ``transforms``), speed [m/s] of the ego."""
+        transform = self.ego.get_transform()
+        velocity = self.ego.get_velocity()
+        position = np.array([transform.location.x, transform.location.y], dtype=float)
+        speed = math.sqrt(velocity.x**2 + velocity.y**2 + velocity.z**2)
+        return position, math.radians(transform.rotation.yaw), speed
+
+    def _location(self) -> np.ndarray:
+        location = self.ego.get_transform().location
+        return np.array([location.x, location.y, location.z], dtype=float)
+
+    def _carla_location(self) -> Any:
+        return self.ego.get_transform().location
+
+    def _lane_centre_offset(self, lane: Any, position: np.ndarray) -> float:
+        centre = lane.transform.location
+        relative = world_to_ego(np.array([[centre.x, centre.y]]), position, lane.transform.rotation.yaw)
+        return float(relative[0, 1])
+
+    def _others(self) -> list[Any]:
+        return [a for a in self._actors if a is not self.ego]
+
+    def _traffic_speeds(self, position: np.ndarray, heading: float) -> tuple[float | None, float | None]:
+        nearby, every = [], []
+        for other in self._others():
+            location, velocity = other.get_transform().location, other.get_velocity()
+            speed = math.hypot(velocity.x, velocity.y)
+            every.append(speed)
+            yaw = math.radians(other.get_transform().rotation.yaw)
+            if (
+                math.hypot(location.x - position[0], location.y - position[1]) < 50.0
+                and abs(math.cos(yaw - heading)) > 0.7
+            ):
+                nearby.append(speed)
+        return (float(np.mean(nearby)) if nearby else None), (float(np.mean(every)) if every else None)
+
+    def _time_to_collision(self, position: np.ndarray, heading: float, speed: float) -> float:
+        best = math.inf
+        for other in self._others():
+            transform, velocity = other.get_transform(), other.get_velocity()
+            relative = world_to_ego(
+                np.array([[transform.location.x, transform.location.y]]), position, math.degrees(heading)
+            )[0]
+            if relative[0] <= 0 or abs(relative[1]) > LEAD_HALF_WIDTH:
+                continue
+            closing = speed - (velocity.x * math.cos(heading) + velocity.y * math.sin(heading))
+            if closing > 0.1:
+                best = min(best, max(relative[0] - 4.5, 0.0) / closing)  # minus about one car length
+        return best
+
+    def _camera_image(self, frame: int) -> np.ndarray:
+        """The camera's RGB image of ``frame`` (CARLA sends BGRA; older frames in the queue are dropped)."""
+        while True:
+            try:
+                image = self._images.get(timeout=SENSOR_WAIT_S)
+            except queue.Empty:
+                raise RuntimeError(f"no camera image for frame {frame} within {SENSOR_WAIT_S} s") from None
+            if int(image.frame) >= frame:
+                break
+        bgra = np.frombuffer(bytes(image.raw_data), dtype=np.uint8).reshape(image.height, image.width, 4)
+        return np.ascontiguousarray(bgra[:, :, 2::-1])
+
+    def _drain_events(self) -> None:
+        self._collisions[:] = []
+        self._invasions[:] = []
+
+    # -- observation / info ------------------------------------------------------------------------------
+    def target_points(self, position: np.ndarray, heading: float) -> np.ndarray:
+        points = np.array([self.dense.point_at(self.progress + d) for d in self.config.target_point_distances])
+        return world_to_ego(points, position, math.degrees(heading))
+
+    def _observation(self) -> dict:
+        from clear.envs.drive_env import COMMANDS
+
+        position, heading, speed = self._pose()
+        speed_limit = float(self.ego.get_speed_limit()) / 3.6
+        command = self.dense.commands[self.dense.index_at(self.progress)]
+        return {
+            "image": self._image,
+            "speed": np.array([speed], dtype=np.float32),
+            "target_points": self.target_points(position, heading).astype(np.float32),
+            "command": command,
+            "speed_limit": np.array([speed_limit], dtype=np.float32),
+            "prompt": (
+                f"Current speed: {speed:.1f} m/s. Speed limit: {speed_limit * 3.6:.0f} km/h. "
+                f"Command: {COMMANDS[command]}. What should the ego vehicle do next?"
+            ),
+        }
+
+    def _info(self) -> dict:
+        assert self.route is not None
+        return {
+            "suite": self.config.suite,
+            "route_id": self.routes.index(self.route),
+            "ability": None,
+            "route_completion": self.metrics.route_completion,
+            "progress": self.progress,
+            "time": self.time,
+        }
+
+    def render(self) -> np.ndarray | None:
+        return self._image if self.route is not None else None
+
+    # -- teardown ----------------------------------------------------------------------------------------
+    def _destroy_actors(self) -> None:
+        for sensor in self._sensors:
+            sensor.stop()
+        actors, self._sensors, self._actors = [*self._sensors, *self._actors], [], []
+        if actors and self.connection.connected:
+            destroy = self.carla.command.DestroyActor
+            self.connection.client.apply_batch_sync([destroy(a) for a in actors], True)
+
+    def close(self) -> None:
+        try:
+            if self.connection.connected:
+                self._destroy_actors()
+        finally:
+            self.connection.close()

@@ -1,0 +1,195 @@
+"""CarlaDriveEnv against a fake ``carla`` module (tests/fake_carla.py): the env's own logic, no server.
+
+What a real server adds (physics, the map's lanes, sensors' timing, the Traffic Manager) is not checked
+here: see the README's CARLA section for the commands that check it against a server.
+"""
+
+from __future__ import annotations
+
+import fake_carla  # tests/fake_carla.py (pytest puts tests/ on sys.path)
+import numpy as np
+import pytest
+
+from clear.config import ConfigError
+from clear.envs import DriveEnv, DriveEnvFactory, make_env_config, route_count
+from clear.envs.carla.connection import CarlaConnection
+from clear.envs.carla.env import CarlaDriveEnv
+from clear.sim_link import SimulatorLost
+
+ROUTES = """<routes>
+  <route id="7" town="Town01"><waypoint x="0" y="0" z="0"/><waypoint x="120" y="0" z="0"/></route>
+  <route id="8" town="Town02"><waypoint x="0" y="0" z="0"/><waypoint x="60" y="0" z="0"/></route>
+</routes>"""
+CRUISE = np.array([0.0, 0.0, 0.0, 0.0, 10.0])  # stay on the base lane centre at 10 m/s
+
+
+def carla_config(tmp_path, **overrides):
+    routes = tmp_path / "routes.xml"
+    routes.write_text(ROUTES)
+    carla = {"route_files": {"longest6": str(routes)}, **overrides.pop("carla", {})}
+    return make_env_config(backend="carla", suite="longest6", carla=carla, **overrides)
+
+
+def make(tmp_path, server=None, **overrides):
+    server = server or fake_carla.FakeServer()
+    config = carla_config(tmp_path, **overrides)
+    connection = CarlaConnection(config.carla.connection_for(0), client_factory=server.client)
+    env = CarlaDriveEnv(
+        config,
+        0,
+        carla_module=fake_carla.module(),
+        route_planner=fake_carla.straight_route_planner,
+        connection=connection,
+    )
+    return env, server
+
+
+def drive(env, action, limit=2000):
+    for _ in range(limit):
+        obs, reward, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            return obs, reward, terminated, truncated, info
+    raise AssertionError("the episode did not end")
+
+
+def test_a_clean_route_is_completed_and_scored_by_the_shared_metrics(tmp_path):
+    env, server = make(tmp_path, protocol="leaderboard")
+    obs, info = env.reset(seed=0, options={"route_id": 0})
+    assert env.observation_space.contains(obs)
+    assert obs["image"].shape == (64, 128, 3) and obs["image"][0, 0].tolist() == [30, 20, 10]  # BGRA -> RGB
+    assert info["route_id"] == 0 and server.world.settings.synchronous_mode
+    assert env.ticks_per_step == 4  # 20 Hz physics, 5 Hz policy
+    rewards = []
+    while True:
+        obs, reward, terminated, truncated, info = env.step(CRUISE)
+        rewards.append(reward)
+        if terminated or truncated:
+            break
+    metrics = info["episode_metrics"]
+    assert terminated and not truncated and metrics["termination"] == "route_completed"
+    assert metrics["route_completion"] == pytest.approx(100.0) and metrics["success"]
+    assert metrics["driving_score"] == pytest.approx(100.0 * metrics["min_speed_factor"])
+    assert sum(rewards) == pytest.approx(1.0, abs=0.05)  # delta RC sums to the route, no penalty on this drive
+    assert abs(obs["target_points"][0, 1]) < 0.5  # the route is straight ahead
+
+
+def test_a_collision_ends_a_training_episode_with_the_terminal_penalty(tmp_path):
+    env, server = make(tmp_path, protocol="train")
+    env.reset(seed=0, options={"route_id": 0})
+    server.world.collide_at(server.world.frame + 10, "vehicle.audi.a2", 99)
+    _, reward, terminated, _, info = drive(env, CRUISE)
+    assert terminated and info["episode_metrics"]["termination"] == "collision"
+    assert info["episode_metrics"]["infractions"]["collision_vehicle"] == 1
+    assert reward < -0.9  # - P
+
+
+def test_the_leaderboard_counts_a_collision_and_drives_on(tmp_path):
+    env, server = make(tmp_path, protocol="leaderboard")
+    env.reset(seed=0, options={"route_id": 0})
+    server.world.collide_at(server.world.frame + 10, "static.prop.streetbarrier", 0)
+    penalised = []
+    while True:
+        _, reward, terminated, truncated, info = env.step(CRUISE)
+        penalised.append(reward < 0)
+        if terminated or truncated:
+            break
+    metrics = info["episode_metrics"]
+    assert metrics["termination"] == "route_completed" and sum(penalised) == 1
+    assert metrics["infractions"]["collision_layout"] == 1 and not metrics["success"]
+    assert metrics["driving_score"] == pytest.approx(100.0 * 0.65 * metrics["min_speed_factor"])
+
+
+def test_leaving_the_road_ends_a_training_episode_as_a_layout_collision(tmp_path):
+    env, _ = make(tmp_path, protocol="train", action_space="control")
+    env.reset(seed=0, options={"route_id": 0})
+    _, reward, terminated, _, info = drive(env, np.array([0.3, 0.6]))  # steer left (-y in CARLA) off the lane
+    assert terminated and info["episode_metrics"]["termination"] == "off_road"
+    assert info["episode_metrics"]["infractions"]["collision_layout"] == 1 and reward < -0.9
+
+
+def test_a_stopped_ego_is_blocked_and_the_route_times_out_by_its_length(tmp_path):
+    env, _ = make(tmp_path, protocol="leaderboard", blocked_timeout_s=3.0)
+    env.reset(seed=0, options={"route_id": 0})
+    *_, info = drive(env, np.array([0.0, 0.0, 0.0, 0.0, 0.0]))
+    assert info["episode_metrics"]["termination"] == "blocked"
+    assert env.time_limit == pytest.approx(0.8 * 119.0 + 5.0, abs=1.0)  # LB1.0: 0.8 s/m + 5 s
+
+
+def test_a_route_in_another_town_loads_that_map_once_keeping_synchronous_mode(tmp_path):
+    env, server = make(tmp_path)
+    env.reset(seed=0, options={"route_id": "8"})  # a string picks the route by its id
+    env.reset(seed=1, options={"route_id": 1})
+    assert server.loads == ["Town02"] and server.world.settings.synchronous_mode
+
+
+def test_a_tick_time_out_is_a_lost_simulator(tmp_path):
+    env, server = make(tmp_path)
+    env.reset(seed=0, options={"route_id": 0})
+    server.tick_timeout_at = server.world.frame + 2
+    with pytest.raises(SimulatorLost):
+        drive(env, CRUISE)
+
+
+def test_close_destroys_every_actor_and_gives_the_server_its_settings_back(tmp_path):
+    env, server = make(tmp_path, carla={"background_vehicles": 2})
+    env.reset(seed=0, options={"route_id": 0})
+    spawned = list(server.world.actors)
+    assert len(spawned) == 6  # ego, camera, collision, lane invasion, 2 background vehicles
+    assert server.traffic_manager.synchronous and sum(a.autopilot for a in spawned) == 2
+    env.step(CRUISE)
+    env.close()
+    assert server.world.actors == [] and set(server.destroyed) == set(spawned)
+    assert not server.world.settings.synchronous_mode
+
+
+def test_each_env_of_a_host_gets_its_own_server_and_traffic_manager_port(tmp_path):
+    config = carla_config(tmp_path, carla={"servers_per_host": 4})
+    ports = [(c.port, c.traffic_manager_port) for c in map(config.carla.connection_for, range(5))]
+    assert ports == [(2000, 8000), (2004, 8004), (2008, 8008), (2012, 8012), (2000, 8000)]
+
+
+def test_backend_config_errors_name_the_key(tmp_path):
+    with pytest.raises(ConfigError, match="carla.route_files.*'bench2drive'"):
+        make_env_config(backend="carla", suite="bench2drive")
+    with pytest.raises(ConfigError, match="'backend'"):
+        make_env_config(backend="sumo")
+    with pytest.raises(ConfigError, match="'route_id': 2 out of range"):
+        carla_config(tmp_path, route_id=2)
+    with pytest.raises(ConfigError, match="'backend'.*highway"):
+        DriveEnv(carla_config(tmp_path))
+    assert route_count(carla_config(tmp_path), "longest6") == 2
+
+
+def test_the_env_factory_builds_the_carla_env_and_says_what_to_install(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "carla", None)  # as on a machine without the CARLA client
+    with pytest.raises(ImportError, match=r"clear-rl\[carla\]"):
+        DriveEnvFactory(carla_config(tmp_path))(0)
+
+
+def test_stages_refuse_what_only_the_highway_backend_has(tmp_path):
+    from clear.config import load_config
+    from pipelines import evaluate, prep
+
+    routes = tmp_path / "routes.xml"
+    routes.write_text(ROUTES)
+    carla = ["env.backend=carla", f"env.carla.route_files.longest6={routes}", f"env.carla.route_files.train={routes}"]
+    with pytest.raises(ConfigError, match="'env.backend'.*privileged expert"):
+        load_config(prep.PrepConfig, prep.DEFAULT_CONFIG, carla)
+    with pytest.raises(ConfigError, match="'policies.expert'.*highway backend only"):
+        load_config(evaluate.EvaluateConfig, evaluate.DEFAULT_CONFIG, [*carla, "suites=[longest6]"])
+    with pytest.raises(ConfigError, match="'video.routes'"):
+        load_config(
+            evaluate.EvaluateConfig, evaluate.DEFAULT_CONFIG, [*carla, "suites=[longest6]", "policies.expert=null"]
+        )
+    with pytest.raises(ConfigError, match="'env.carla.route_files'.*'bench2drive'"):
+        load_config(
+            evaluate.EvaluateConfig, evaluate.DEFAULT_CONFIG, [*carla, "policies.expert=null", "video.routes=[]"]
+        )
+    ok = load_config(
+        evaluate.EvaluateConfig,
+        evaluate.DEFAULT_CONFIG,
+        [*carla, "suites=[longest6]", "policies.expert=null", "video.routes=[]", "route_limit=1"],
+    )
+    assert ok.route_ids("longest6") == [0]
