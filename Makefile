@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 # CPU torch first, pinned, so no multi-GB CUDA build is pulled in as a dependency.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: install chromium run demo test lint bench clean
+.PHONY: install chromium postgresql run demo test lint bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,7 +31,14 @@ chromium:
 	  apt-cache show chromium >/dev/null 2>&1 || apt-get update -qq >/dev/null; \
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium fonts-liberation >/dev/null; }
 
-test: install chromium
+# PostgreSQL's server binaries (Debian's postgresql-15) for tests/test_mlflow_postgres.py, which starts its own
+# server as an unprivileged user; installed only where initdb is missing.
+postgresql:
+	@command -v initdb >/dev/null 2>&1 || test -x /usr/lib/postgresql/15/bin/initdb || { \
+	  apt-cache show postgresql-15 >/dev/null 2>&1 || apt-get update -qq >/dev/null; \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends postgresql-15 >/dev/null; }
+
+test: install chromium postgresql
 	SDL_VIDEODRIVER=dummy $(PY) -m pytest -q --durations=25 $(ARGS)
 
 # Lint, format check and type check; .ci/run runs it beside the tests.

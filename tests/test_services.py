@@ -17,13 +17,10 @@ import os
 import re
 import secrets
 import shutil
-import signal
-import socket
 import struct
 import subprocess
 import sys
 import tempfile
-import time
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
@@ -32,6 +29,7 @@ from pathlib import Path
 
 import psutil
 import pytest
+from service_helpers import free_port, stop_group, wait_http  # tests/service_helpers.py
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent  # the venv's `ray`, `mlflow` and `python`
@@ -76,12 +74,6 @@ def relative_store_overrides(out: Path) -> list[str]:
     return job_overrides(out, "sqlite:///mlflow.db")
 
 
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 @dataclass
 class Services:
     """The running head and server, and the one job submitted to them."""
@@ -120,34 +112,6 @@ def checkout_outputs() -> str:
         text=True,
         check=True,
     ).stdout
-
-
-def wait_http(
-    url: str, proc: subprocess.Popen, log: Path, what: str, token: str | None = None, timeout: float = 90
-) -> None:
-    headers = {"Authorization": f"Bearer {token}"} if token else {}
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"{what} exited with {proc.returncode}:\n{log.read_text()[-3000:]}")
-        try:
-            with urllib.request.urlopen(urllib.request.Request(url, headers=headers), timeout=5):
-                return
-        except (urllib.error.URLError, OSError):
-            time.sleep(1)
-    raise RuntimeError(f"{what} did not answer {url} within {timeout:.0f} s:\n{log.read_text()[-3000:]}")
-
-
-def stop_group(proc: subprocess.Popen | None, grace_s: float = 30) -> None:
-    """SIGTERM the process group this test started (start_new_session), SIGKILL it if it lingers."""
-    if proc is None or proc.poll() is not None:
-        return
-    os.killpg(proc.pid, signal.SIGTERM)
-    try:
-        proc.wait(timeout=grace_s)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
 
 
 def kill_leftovers(mark: str) -> None:
