@@ -5,10 +5,11 @@
 #   runs_root=/mnt/clear/runs  tracking.tracking_uri=http://<MLflow every node reaches>:5000
 #   pretrain.model.pretrained_path=/mnt/clear/models/InternVL3-1B
 # evaluate has no paper-scale config yet: it runs with its defaults, in finetune's env (the paper camera).
-# prep asks for 1 of the shared cluster.simulator_resource per task here (accelerator_type:V100: one task
-# per node); pipelines/prep.py with prep_paper.yaml alone asks for the sim tag (8 per node).
+# prep's shard tasks ask for the sim tag (8 per simulator node: 32 at once), not the shared
+# cluster.simulator_resource (accelerator_type:V100, which Ray advertises once per node: 4 at once).
 runs_root: runs
 prep:
+  task_resource: sim
   num_routes: 17600
   max_steps_per_route: 300
   sample_every: 1

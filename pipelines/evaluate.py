@@ -78,6 +78,7 @@ from clear.models.acting import FrozenVLAPolicy
 from clear.platform import ClusterConfig, SimPoolConfig, build_pool, connect, derive_seed, shutdown
 from clear.platform.episode_runner import EpisodeJob, EpisodeRunner
 from clear.platform.job_paths import check_stage_paths
+from clear.platform.shared_storage import check_shared_storage
 from clear.platform.stages import (
     StageOptions,
     StageResult,
@@ -384,6 +385,7 @@ class EvaluateRecipe:
         )
         if self.cached is None and cfg.simulators.backend == "ray":
             self.owns_ray = connect(cfg.cluster)
+            check_shared_storage({"runs_root": cfg.runs_root})
 
     def _input_hashes(self) -> dict[str, str]:
         """What the tables are computed from: each row's checkpoint content and the open-loop dataset."""

@@ -46,6 +46,7 @@ from clear.platform import ClusterConfig, SimPoolConfig, connect, shutdown
 from clear.platform.job_paths import check_stage_paths
 from clear.platform.learner_group import check_retention, export_checkpoint_file, fit_learner_group
 from clear.platform.preemption import PreemptionConfig
+from clear.platform.shared_storage import check_shared_storage
 from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
 from clear.platform.stepper import CollectionConfig
 from clear.platform.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
@@ -613,6 +614,8 @@ class FinetuneRecipe:
         if self.cached is not None:
             return
         self.owns_ray = connect(cfg.cluster)
+        # Learners on other nodes load the VLA and write Ray Train checkpoints under the stage folder.
+        check_shared_storage({"runs_root": cfg.runs_root}, {"pretrain_checkpoint": cfg.pretrain_checkpoint})
         if cfg.num_learners > 1 and cfg.preemption.enabled:
             from clear.platform.preemption import start_rollout_board
 

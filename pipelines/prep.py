@@ -58,6 +58,7 @@ from clear.envs.labels import LabelConfig, clean_label_steps, episode_labels
 from clear.envs.language import commentary, random_vqa
 from clear.platform import ClusterConfig, connect, shutdown
 from clear.platform.job_paths import check_stage_paths
+from clear.platform.shared_storage import check_shared_storage
 from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
 from clear.platform.tracking import Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 
@@ -82,6 +83,10 @@ class PrepConfig:
     max_steps_per_route: int = 300  # policy steps per route at most
     sample_every: int = 2  # keep every n-th policy step as a sample
     routes_per_task: int = 2  # routes driven (and one shard written) per Ray task
+    # The resource tag each shard task asks 1 of; null: cluster.simulator_resource. Inside full.py the
+    # cluster section is shared with finetune, whose paper value (accelerator_type:V100) Ray advertises once
+    # per node: prep sets its own tag (sim, 8 per simulator node) so its tasks are not 1 per node.
+    task_resource: str | None = None
     seed: int = 0
     overwrite: bool = False  # rebuild even if a verified dataset of this config exists (removes the old files)
     tokenizer_vocab_size: int = 512  # the tiny preset's BPE tokenizer, trained on the dataset's text
@@ -90,7 +95,12 @@ class PrepConfig:
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     # Not part of the dataset's identity: how the driving is chunked into Ray tasks does not change it.
-    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("overwrite", "routes_per_task")
+    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("overwrite", "routes_per_task", "task_resource")
+
+    @property
+    def shard_resource(self) -> str:
+        """The tag each shard task asks 1 of (``task_resource``, else the cluster's simulator tag)."""
+        return self.task_resource or self.cluster.simulator_resource
 
     def validate(self) -> None:
         if self.num_routes < 2:
@@ -295,6 +305,7 @@ class PrepRecipe:
         self.cached = self.stage.open(to_dict(self.config), tags={"config_hash": self.hash})
         if self.cached is None:
             self.owns_ray = connect(self.config.cluster)
+            check_shared_storage({"runs_root": self.config.runs_root})  # shard tasks on other nodes write there
 
     def run(self) -> dict:
         if self.cached is not None:
@@ -305,7 +316,7 @@ class PrepRecipe:
         started = time.perf_counter()
         splits = split_routes(self.config)
         per_task = self.config.routes_per_task
-        resources = {self.config.cluster.simulator_resource: 1}
+        resources = {self.config.shard_resource: 1}
         refs = []
         for split, ids in splits.items():
             for k in range(0, len(ids), per_task):

@@ -43,6 +43,7 @@ from clear.models.vla import VLAConfig
 from clear.platform import ClusterConfig, connect, shutdown
 from clear.platform.job_paths import check_stage_paths
 from clear.platform.learner_group import check_retention, export_checkpoint_file, fit_learner_group
+from clear.platform.shared_storage import check_shared_storage
 from clear.platform.stages import (
     StageOptions,
     StageResult,
@@ -427,6 +428,8 @@ class PretrainRecipe:
         )
         if self.cached is None:
             self.owns_ray = connect(self.config.cluster)
+            # Learners on other nodes read the dataset and write checkpoints under the stage folder.
+            check_shared_storage({"runs_root": self.config.runs_root}, {"data_dir": self.config.data_dir})
 
     def train(self):
         cfg = self.config

@@ -194,6 +194,9 @@ def test_full_paper_config_is_the_paper_stage_configs(job_config):
     assert to_dict(full.cluster) == to_dict(finetune.cluster)
     assert to_dict(full.tracking) == to_dict(finetune.tracking)
     assert pretrain.cluster.learner_resource == full.cluster.learner_resource
+    # prep's tasks ask for the sim tag (8 per simulator node), alone and inside full.py, not the shared
+    # cluster.simulator_resource (accelerator_type:V100: one per node).
+    assert prep.shard_resource == full.prep.shard_resource == "sim" != full.cluster.simulator_resource
     # The RayJob changes only paths on top of it.
     assert job_config.runs_root == "/mnt/clear/runs"
     assert job_config.pretrain.model.pretrained_path == "/mnt/clear/models/InternVL3-1B"

@@ -146,9 +146,9 @@ def pretrain_demands(config: Any, prefix: str = "pretrain") -> list[Demand]:
 
 
 def prep_demands(config: Any, prefix: str = "prep") -> list[Demand]:
-    """Prep's expert-driving tasks: ``drive_shard`` asks for 1 CPU (a task's default) and 1 of the
-    simulator tag (pipelines/prep.py). Tasks queue, so one that fits is enough for the stage to finish."""
-    return [Demand(f"{prefix}.drive_shard", {"CPU": 1.0, config.cluster.simulator_resource: 1.0}, 1)]
+    """Prep's expert-driving tasks: ``drive_shard`` asks for 1 CPU (a task's default) and 1 of its tag
+    (``PrepConfig.shard_resource``). Tasks queue, so one that fits is enough for the stage to finish."""
+    return [Demand(f"{prefix}.drive_shard", {"CPU": 1.0, config.shard_resource: 1.0}, 1)]
 
 
 def evaluate_demands(config: Any, prefix: str = "evaluate") -> list[Demand]:

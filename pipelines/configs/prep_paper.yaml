@@ -17,8 +17,8 @@ env:
   image_width: 896
   image_height: 448
   pixels_per_metre: 14.0
+# Each prep task asks for 1 of this tag. The simulator nodes advertise sim: 8 (infra/), so 32 tasks run at
+# once; accelerator_type:V100 is 1 per node, which would run only 4 (one per node).
+task_resource: sim
 cluster:
   address: auto
-  # Each prep task asks for 1 of this tag. The simulator nodes advertise sim: 8 (infra/), so 32 tasks run
-  # at once; accelerator_type:V100 is 1 per node, which would run only 4 (one per node).
-  simulator_resource: sim

@@ -1,0 +1,74 @@
+"""check_shared_storage: every node of a multi-node cluster must see the outputs and inputs of a stage."""
+
+from __future__ import annotations
+
+import pytest
+
+from clear.config import ConfigError
+from clear.platform.shared_storage import MARKER_PREFIX, check_shared_storage
+
+NODES = [{"NodeID": "a" * 56, "NodeManagerAddress": "10.0.0.1"}, {"NodeID": "b" * 56, "NodeManagerAddress": "10.0.0.7"}]
+
+
+def blind(node: str, missing: str):
+    """A probe for which node ``node`` does not see paths containing ``missing`` (a node-local disk)."""
+
+    def probe(node_id: str, paths):
+        return [not (node_id == node and missing in path) for path in paths]
+
+    return probe
+
+
+def test_one_node_has_nothing_to_check_and_writes_nothing(tmp_path):
+    assert check_shared_storage({"runs_root": str(tmp_path / "runs")}, nodes=NODES[:1]) == []
+    assert not (tmp_path / "runs").exists()
+
+
+def test_an_output_folder_a_node_cannot_see_is_refused_naming_key_and_node(tmp_path):
+    runs = tmp_path / "runs"
+    with pytest.raises(ConfigError, match=r"'runs_root'.*not on storage every node sees: node 10\.0\.0\.7"):
+        check_shared_storage({"runs_root": str(runs)}, nodes=NODES, probe=blind("b" * 56, MARKER_PREFIX))
+    assert list(runs.iterdir()) == []  # the marker is removed whatever happened
+
+
+def test_an_input_a_node_cannot_see_is_refused(tmp_path):
+    vla = tmp_path / "vla.pt"
+    vla.write_bytes(b"x")
+    with pytest.raises(ConfigError, match="'pretrain_checkpoint'"):
+        check_shared_storage(
+            {"runs_root": str(tmp_path / "runs")},
+            {"pretrain_checkpoint": str(vla)},
+            nodes=NODES,
+            probe=blind("a" * 56, "vla.pt"),
+        )
+
+
+def test_shared_paths_pass_and_storage_uris_are_not_probed(tmp_path):
+    asked: list[list[str]] = []
+
+    def probe(node_id, paths):
+        asked.append(list(paths))
+        return [True] * len(paths)
+
+    checked = check_shared_storage(
+        {"runs_root": str(tmp_path / "runs"), "storage": "s3://bucket/clear"}, nodes=NODES, probe=probe
+    )
+    assert checked == ["a" * 56, "b" * 56]
+    assert len(asked) == 2 and all(len(paths) == 1 and MARKER_PREFIX in paths[0] for paths in asked)
+
+
+def test_on_a_real_two_node_cluster_each_node_runs_the_check(tmp_path):
+    import ray
+    from ray.cluster_utils import Cluster
+
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    cluster.add_node(num_cpus=1)
+    try:
+        ray.init(address=cluster.address)
+        cluster.wait_for_nodes()
+        checked = check_shared_storage({"runs_root": str(tmp_path / "runs")})  # one machine: both see it
+        assert sorted(checked) == sorted(node["NodeID"] for node in ray.nodes() if node["Alive"])
+        assert len(checked) == 2 and list((tmp_path / "runs").iterdir()) == []
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
