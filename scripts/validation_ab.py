@@ -45,12 +45,12 @@ def relabel(results: Sequence[EpisodeResult], policy: str, seed: int) -> list[Ep
     return [dataclasses.replace(r, policy=policy, seed=seed) for r in results]
 
 
-def drive(source: str, label: str, routes: int) -> list[EpisodeResult]:
+def drive(source: str, label: str, routes: int, family: str | None = None) -> list[EpisodeResult]:
     """``source``'s deterministic episodes on the validation mini-suite: the evaluate stage's local pool
     (one simulator actor, 4 envs in 2 lanes, so the simulators step while the VLA acts)."""
     env = DriveEnvConfig(suite=VALIDATION_SUITE, protocol=VALIDATION_PROTOCOL)
     loaded = load_acting_policy(source, env)
-    config = ValidationConfig(routes=routes)
+    config = ValidationConfig(routes=routes, family=family)
     pool_config = SimPoolConfig(num_actors=1, envs_per_actor=4, groups_per_actor=2, autoreset=False)
     pool = build_pool(pool_config, DriveEnvFactory(loaded.env_config))
     try:
@@ -68,7 +68,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--vla", required=True, help="the IL checkpoint (pretrain's vla.pt)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--routes", type=int, default=10, help="validation routes (spread over the suite)")
+    parser.add_argument(
+        "--routes", type=int, default=10, help="validation routes: ids 0 .. N-1 (of --family only, if given)"
+    )
+    parser.add_argument(
+        "--family", default=None, help="only validation routes of this generator family (longest6: the long routes)"
+    )
     parser.add_argument("--variant", nargs="+", action="append", required=True, metavar="NAME [KEY=VALUE ...]")
     parser.add_argument("--common", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every variant")
     args = parser.parse_args(argv)
@@ -82,12 +87,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             argv_ft = [f"pretrain_checkpoint={args.vla}", *args.common, *overrides, f"seed={seed}"]
             checkpoints[f"{name}_s{seed}"] = str(finetune.main(argv_ft))
     connect()  # the local Ray the finetunes used (or a new one): the simulator actor runs there
-    episodes = drive(args.vla, "IL", args.routes)
+    episodes = drive(args.vla, "IL", args.routes, args.family)
     for label, path in checkpoints.items():
-        episodes += drive(path, label, args.routes)
+        episodes += drive(path, label, args.routes, args.family)
     il = [r for r in episodes if r.policy == "IL"]
     groups: dict[str, list[EpisodeResult]] = {}
-    report: dict[str, Any] = {"vla": args.vla, "seeds": args.seeds, "routes": args.routes, "variants": {}}
+    report: dict[str, Any] = {"vla": args.vla, "seeds": args.seeds, "routes": args.routes, "family": args.family}
+    report["variants"] = {}
     report["IL"] = {k: round(summarize(il)[m], 2) for k, m in METRICS.items()}
     for name, *overrides in args.variant:
         pooled: list[EpisodeResult] = []

@@ -41,3 +41,18 @@ def test_metrics_carry_the_table_numbers_and_why_episodes_ended():
     assert metrics["val/driving_score"] == 40.0 and metrics["val/infractions_per_km/collision_vehicle"] == 1.5
     assert metrics["val/ended/route_completed"] == 0.5 and metrics["val/ended/timeout"] == 0.5
     assert metrics["val/ended/route_deviation"] == 0.0
+
+
+def test_a_family_mini_suite_holds_only_that_generators_routes():
+    from clear.envs.routes import make_route, route_family
+
+    long_routes = ValidationConfig(routes=5, family="longest6")
+    ids = long_routes.route_ids()
+    assert len(ids) == 5 and ids == sorted(ids)
+    assert all(route_family("validation", i) == "longest6" and make_route("validation", i).ability is None for i in ids)
+    skipped = [i for i in range(ids[-1]) if i not in ids]
+    assert skipped and all(make_route("validation", i).ability is not None for i in skipped)  # the mixture's others
+    assert [job.route_id for job in long_routes.jobs()] == ids
+    assert ValidationConfig(routes=3).route_ids() == [0, 1, 2]  # no family: the first routes, as before
+    with pytest.raises(ConfigError, match="'family'"):
+        ValidationConfig(family="highway").validate()

@@ -225,11 +225,24 @@ def make_route(suite: str, route_id: int) -> RouteSpec:
         per_ability = SUITE_SIZES["bench2drive"] // len(ABILITIES)
         ability = ABILITIES[route_id // per_ability]
         return _spec(suite, route_id, ability, ABILITY_BUILDERS[ability])
-    # Training and validation generators: same families, disjoint seeds; long routes and single abilities.
-    family_rng = np.random.default_rng(_SUITE_SEED_BASE[suite] + route_id)
-    family = str(family_rng.choice(["longest6", *ABILITIES], p=[0.3] + [0.14] * 5))
+    family = route_family(suite, route_id)
     builder = _longest6 if family == "longest6" else ABILITY_BUILDERS[family]
     return _spec(suite, route_id, None if family == "longest6" else family, builder)
+
+
+FAMILIES = ("longest6", *ABILITIES)  # the generators a train / validation route is drawn from
+
+
+def route_family(suite: str, route_id: int) -> str:
+    """Which generator builds route ``route_id`` of ``suite``: its held-out suite's name for longest6 and
+    bench2drive, else (train, validation: the same mixture, disjoint seeds) longest6 with p 0.3 or one
+    Bench2Drive ability with p 0.14 each."""
+    if suite == "longest6":
+        return "longest6"
+    if suite == "bench2drive":
+        return ABILITIES[int(route_id) // (SUITE_SIZES["bench2drive"] // len(ABILITIES))]
+    family_rng = np.random.default_rng(_SUITE_SEED_BASE[suite] + int(route_id))
+    return str(family_rng.choice(list(FAMILIES), p=[0.3] + [0.14] * 5))
 
 
 def suite_route_ids(suite: str) -> list[int]:
@@ -243,6 +256,8 @@ __all__ = [
     "Segment",
     "ScenarioEvent",
     "make_route",
+    "route_family",
+    "FAMILIES",
     "suite_size",
     "suite_route_ids",
     "suite_seeds",

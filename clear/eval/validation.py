@@ -21,7 +21,7 @@ from typing import Any
 
 from clear.config import ConfigError
 from clear.envs.drive_env import DriveEnvConfig
-from clear.envs.routes import suite_size
+from clear.envs.routes import FAMILIES, route_family, suite_size
 from clear.eval.aggregate import summarize
 from clear.platform.episode_runner import ActingPolicy, EpisodeJob, EpisodeRunner
 
@@ -41,6 +41,10 @@ class ValidationConfig:
     first_route: int = 0  # the same routes at every point of every run's curve
     seeds: int = 1  # reset seeds per route
     envs: int = 2  # in-process envs driving the routes at once (batched VLA forward)
+    # Only validation routes of this generator family (clear.envs.routes.FAMILIES): "longest6" draws the
+    # mini-suite from the long multi-segment routes the longest6 suite is made of (30 % of the stream),
+    # whose scores the mixed mini-suite did not predict (results/rl_diagnosis.md). null: every family.
+    family: str | None = None
 
     def validate(self) -> None:
         if self.every_samples < 0:
@@ -48,11 +52,26 @@ class ValidationConfig:
         for key in ("routes", "seeds", "envs"):
             if getattr(self, key) < 1:
                 raise ConfigError(f"config key '{key}': must be >= 1, got {getattr(self, key)}")
-        if self.first_route < 0 or self.first_route + self.routes > suite_size(VALIDATION_SUITE):
+        if self.family is not None and self.family not in FAMILIES:
+            raise ConfigError(f"config key 'family': {self.family!r} is not one of {', '.join(FAMILIES)} or null")
+        if self.first_route < 0 or len(self.route_ids()) < self.routes:
             raise ConfigError(
-                f"config key 'first_route': routes {self.first_route} .. {self.first_route + self.routes - 1} "
-                f"are not all among the {suite_size(VALIDATION_SUITE)} validation routes"
+                f"config key 'first_route': {self.routes} validation routes from {self.first_route} on"
+                + (f" of family {self.family!r}" if self.family else "")
+                + f" are not all among the {suite_size(VALIDATION_SUITE)} validation routes"
             )
+
+    def route_ids(self) -> list[int]:
+        """The mini-suite: ``routes`` validation route ids from ``first_route`` on (of ``family`` only)."""
+        if self.family is None:
+            return list(range(self.first_route, min(self.first_route + self.routes, suite_size(VALIDATION_SUITE))))
+        ids: list[int] = []
+        for route_id in range(max(self.first_route, 0), suite_size(VALIDATION_SUITE)):
+            if len(ids) == self.routes:
+                break
+            if route_family(VALIDATION_SUITE, route_id) == self.family:
+                ids.append(route_id)
+        return ids
 
     def due(self, samples_before: int, samples_after: int) -> bool:
         """Whether an update that took the counter from ``samples_before`` to ``samples_after`` ends a period."""
@@ -65,7 +84,7 @@ class ValidationConfig:
         return [
             EpisodeJob(VALIDATION_SUITE, route_id, 7919 * k + route_id)
             for k in range(self.seeds)
-            for route_id in range(self.first_route, self.first_route + self.routes)
+            for route_id in self.route_ids()
         ]
 
 
