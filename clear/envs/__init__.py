@@ -19,15 +19,17 @@ if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point="clear.envs.drive_env:DriveEnv", disable_env_checker=True)
 
 
-def make_env(config: DriveEnvConfig | dict | None = None, index: int = 0, **overrides) -> Any:
+def make_env(
+    config: DriveEnvConfig | dict | None = None, index: int = 0, render_mode: str | None = None, **overrides
+) -> Any:
     """Build the driving env of ``config.backend`` directly (no gymnasium wrappers), e.g. inside a simulator
-    actor; ``index``: the env's index on its host (a CARLA env's server)."""
+    actor; ``index``: the env's index on its host (a CARLA env's server); ``overrides``: DriveEnvConfig keys."""
     cfg = make_env_config(config, **overrides)
     if cfg.backend == "carla":
         from clear.envs.carla.env import CarlaDriveEnv  # imports carla: only where a CARLA env is built
 
-        return CarlaDriveEnv(cfg, index)
-    return DriveEnv(cfg)
+        return CarlaDriveEnv(cfg, index)  # its render() is the camera image, whatever render_mode
+    return DriveEnv(cfg, render_mode=render_mode)
 
 
 @dataclass(frozen=True)
