@@ -57,18 +57,10 @@ def test_shared_paths_pass_and_storage_uris_are_not_probed(tmp_path):
     assert len(asked) == 2 and all(len(paths) == 1 and MARKER_PREFIX in paths[0] for paths in asked)
 
 
-def test_on_a_real_two_node_cluster_each_node_runs_the_check(tmp_path):
+def test_on_a_real_multi_node_cluster_each_node_runs_the_check(ray_cluster, tmp_path):
     import ray
-    from ray.cluster_utils import Cluster
 
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
-    cluster.add_node(num_cpus=1)
-    try:
-        ray.init(address=cluster.address)
-        cluster.wait_for_nodes()
-        checked = check_shared_storage({"runs_root": str(tmp_path / "runs")})  # one machine: both see it
-        assert sorted(checked) == sorted(node["NodeID"] for node in ray.nodes() if node["Alive"])
-        assert len(checked) == 2 and list((tmp_path / "runs").iterdir()) == []
-    finally:
-        ray.shutdown()
-        cluster.shutdown()
+    checked = check_shared_storage({"runs_root": str(tmp_path / "runs")})  # one machine: every node sees it
+    nodes = {ray_cluster.head_node_id, ray_cluster.sim_node_id, ray_cluster.learner_node_id}
+    assert set(checked) == nodes == {node["NodeID"] for node in ray.nodes() if node["Alive"]}
+    assert list((tmp_path / "runs").iterdir()) == []  # the marker is gone
