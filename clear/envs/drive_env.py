@@ -167,6 +167,18 @@ def drive_spaces(config: DriveEnvConfig) -> tuple[gym.spaces.Box, gym.spaces.Dic
     return gym.spaces.Box(low, high, dtype=np.float32), observations
 
 
+def checked_action(action: Any, space: gym.spaces.Box, action_space: str) -> np.ndarray:
+    """``action`` as a float array inside ``space``: the wrong shape or a non-finite value is refused."""
+    array = np.asarray(action, dtype=np.float64)
+    if array.shape != space.shape:
+        raise ValueError(
+            f"action has shape {array.shape}, expected {space.shape} for the {action_space!r} action space"
+        )
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"action contains NaN or infinite values: {array.tolist()}")
+    return np.clip(array, space.low, space.high)
+
+
 def make_env_config(config: DriveEnvConfig | dict | None = None, **overrides: Any) -> DriveEnvConfig:
     """A validated DriveEnvConfig from a config object, a dict and/or keyword overrides."""
     base = OmegaConf.structured(config if isinstance(config, DriveEnvConfig) else DriveEnvConfig)
@@ -280,15 +292,7 @@ class DriveEnv(gym.Env):
 
     # -- stepping --------------------------------------------------------------------------------------
     def _validate_action(self, action: Any) -> np.ndarray:
-        array = np.asarray(action, dtype=np.float64)
-        expected = self.action_space.shape
-        if array.shape != expected:
-            raise ValueError(
-                f"action has shape {array.shape}, expected {expected} for the {self.config.action_space!r} action space"
-            )
-        if not np.all(np.isfinite(array)):
-            raise ValueError(f"action contains NaN or infinite values: {array.tolist()}")
-        return np.clip(array, self.action_space.low, self.action_space.high)
+        return checked_action(action, self.action_space, self.config.action_space)
 
     def step(self, action: Any):
         if self.spec_route is None:

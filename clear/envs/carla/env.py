@@ -133,7 +133,10 @@ class CarlaDriveEnv(gym.Env):
         route_planner: RoutePlanner | None = None,
         connection: CarlaConnection | None = None,
     ):
-        from clear.envs.drive_env import drive_spaces  # the spaces DriveEnv defines, shared
+        # DriveEnv's spaces and action check, shared (imported here: drive_env imports this module)
+        from clear.envs.drive_env import checked_action, drive_spaces
+
+        self._checked_action = checked_action
 
         self.config = config
         self.backend: CarlaBackendConfig = config.carla
@@ -258,7 +261,7 @@ class CarlaDriveEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         if self.done:
             raise RuntimeError("episode is over: call reset() before step()")
-        a = self._validate_action(action)
+        a = self._checked_action(action, self.action_space, self.config.action_space)
         cfg = self.config
         position, heading, _ = self._pose()
         if cfg.action_space == "waypoint":
@@ -285,17 +288,6 @@ class CarlaDriveEnv(gym.Env):
                 break
         self._image = self._camera_image(frame)
         return self._transition(start, collided)
-
-    def _validate_action(self, action: Any) -> np.ndarray:
-        array = np.asarray(action, dtype=np.float64)
-        if array.shape != self.action_space.shape:
-            raise ValueError(
-                f"action has shape {array.shape}, expected {self.action_space.shape} for the "
-                f"{self.config.action_space!r} action space"
-            )
-        if not np.all(np.isfinite(array)):
-            raise ValueError(f"action contains NaN or infinite values: {array.tolist()}")
-        return np.clip(array, self.action_space.low, self.action_space.high)
 
     def _count_collisions(self, location: np.ndarray) -> bool:
         """Count this tick's collision events (LB2.0 de-duplication); True if one was an infraction."""
