@@ -51,7 +51,7 @@ from clear.config import (
 )
 from clear.envs import DriveEnvFactory, route_count
 from clear.envs.drive_env import DriveEnvConfig
-from clear.envs.routes import suite_route_ids, suite_size
+from clear.envs.routes import suite_size
 from clear.eval.aggregate import bootstrap_ci, paired_difference, route_means, summarize
 from clear.eval.policies import EXPERT, MODES, LoadedPolicy, check_source, load_acting_policy
 from clear.eval.qualitative import (
@@ -277,7 +277,7 @@ class EvaluateConfig:
     def route_ids(self, suite: str) -> list[int]:
         """The suite's routes, or ``route_limit`` of them spread evenly over it: a suite is ordered by
         scenario family (bench2drive: 10 routes per ability), so the first N would test one family."""
-        ids = list(range(route_count(self.env, suite))) if self.env.backend != "highway" else suite_route_ids(suite)
+        ids = list(range(route_count(self.env, suite)))  # the backend's routes (highway: suite_route_ids)
         if self.route_limit is None or self.route_limit >= len(ids):
             return ids
         return [ids[i * len(ids) // self.route_limit] for i in range(self.route_limit)]
