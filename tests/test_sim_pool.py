@@ -20,7 +20,7 @@ from gymnasium import spaces
 
 from clear.config import ConfigError, load_config
 from clear.platform.cluster import ClusterConfig
-from clear.platform.sim_host import EnvsNotReset, MissingExpertError, SimulatorHost, derive_seed
+from clear.platform.sim_host import EnvsNotReset, MissingExpertError, SimulatorHost, derive_seed, gcs_actor_field
 from clear.platform.sim_pool import SimPoolConfig, SimulatorPool
 from clear.platform.sim_recovery import SimulatorUnavailable
 from clear.platform.step_batch import LostEpisode, StepBatch
@@ -304,6 +304,18 @@ def test_lost_simulator_server_is_a_crashed_actor_reported_lost(ray_cluster, mak
     )
     assert steps_of(batch.obs) == [1, 1, 0, 0]  # actor 1 restarted, its envs reset
     assert steps_of(pool.step([0] * 4).obs) == [2, 2, 1, 1]
+
+
+def test_killing_a_hung_actor_returns_only_once_ray_counts_its_restart(ray_cluster, make_pool):
+    # ray.kill returns while the GCS still shows the old process ALIVE; a reset sent in that window ran on
+    # the doomed process and the next step lost the actor's episodes a second time (a flaky CI failure).
+    pool = make_pool(max_restarts=1)
+    pool.reset(seed=0)
+    actor_id = pool.actors[1]._actor_id.hex()
+    pool._kill_for_restart(1)
+    assert gcs_actor_field(actor_id, "NumRestarts") == 1
+    pool.reset(seed=0)
+    assert steps_of(pool.step([0] * 4).obs) == [1, 1, 1, 1]
 
 
 def test_exhausted_restarts_raise_simulator_unavailable(ray_cluster, make_pool):

@@ -232,8 +232,25 @@ class ActorRecovery(PoolLayout):
         lost.with_expert = True
 
     def _kill_for_restart(self, actor_index: int) -> None:
-        """Kill a hung actor so that Ray restarts it (counts against max_restarts)."""
-        ray.kill(self._actors[actor_index], no_restart=False)
+        """Kill a hung actor so that Ray restarts it (counts against max_restarts).
+
+        ``ray.kill`` returns before the process is gone: for a few tens of ms the GCS still shows the old
+        incarnation ALIVE, and a ``reset`` sent then can run on the doomed process, succeed, and leave
+        the new process with envs never reset (the next step is then lost a second time). So wait until
+        the GCS counts the restart (or the actor is dead for good) before anything is sent to it.
+        """
+        actor = self._actors[actor_index]
+        actor_id = actor._actor_id.hex()
+        restarts_before = gcs_actor_field(actor_id, "NumRestarts")
+        ray.kill(actor, no_restart=False)
+        if restarts_before is None:  # no GCS view: _recover's retries are all that is left
+            return
+        deadline = time.monotonic() + self.config.restart_timeout_s
+        while time.monotonic() < deadline:
+            restarts = gcs_actor_field(actor_id, "NumRestarts")
+            if gcs_actor_field(actor_id, "State") == "DEAD" or restarts is None or restarts > restarts_before:
+                return
+            time.sleep(_RESTART_POLL_S)
 
     def _recover(self, actor_index: int, seeds: Sequence[int | None], failure: _Failure) -> list[tuple[Any, dict]]:
         """Wait for Ray to restart the actor, then reset its envs with ``seeds``; return the reset replies."""
