@@ -11,6 +11,10 @@ with its 95 % bootstrap CI, where a route's value is its mean over training seed
     python scripts/validation_ab.py --vla runs/pretrain/latest/vla.pt --seeds 0 1 2 --routes 10 \\
         --variant constant ppo.lr_schedule=constant --variant linear ppo.lr_schedule=linear \\
         --common total_samples=20480 validation.every_samples=0
+
+``--policy NAME PATH [PATH ...]`` drives already finetuned checkpoints instead (one per ``--seeds`` entry,
+in that order), e.g. to compare the runs of an earlier reproduction on another validation family; both
+options may be mixed, and the first one given is the reference arm.
 """
 
 from __future__ import annotations
@@ -64,6 +68,15 @@ def difference(a: Sequence[EpisodeResult], b: Sequence[EpisodeResult], metric: s
     return {"mean": round(d.mean, 2), "ci_low": round(d.low, 2), "ci_high": round(d.high, 2), "routes": d.routes}
 
 
+def arms_in_command_line_order(
+    argv: Sequence[str], variants: list[list[str]], policies: list[list[str]]
+) -> list[tuple[str, str, list[str]]]:
+    """(name, "variant" | "policy", overrides or checkpoint paths) in the order given: the first is the reference."""
+    order = [a for a in argv if a in ("--variant", "--policy")]
+    queues = {"--variant": iter(variants), "--policy": iter(policies)}
+    return [(v[0], flag.removeprefix("--"), v[1:]) for flag in order for v in [next(queues[flag])]]
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--vla", required=True, help="the IL checkpoint (pretrain's vla.pt)")
@@ -74,17 +87,34 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument(
         "--family", default=None, help="only validation routes of this generator family (longest6: the long routes)"
     )
-    parser.add_argument("--variant", nargs="+", action="append", required=True, metavar="NAME [KEY=VALUE ...]")
+    parser.add_argument(
+        "--variant", nargs="+", action="append", default=[], metavar="NAME [KEY=VALUE ...]", help="finetune, then drive"
+    )
+    parser.add_argument(
+        "--policy", nargs="+", action="append", default=[], metavar="NAME PATH", help="drive these (one per seed)"
+    )
     parser.add_argument("--common", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every variant")
     args = parser.parse_args(argv)
-    names = [v[0] for v in args.variant]
+    arms = arms_in_command_line_order(argv if argv is not None else sys.argv[1:], args.variant, args.policy)
+    names = [name for name, _, _ in arms]
+    if not arms:
+        parser.error("give at least one --variant or --policy")
     if len(set(names)) != len(names):
-        parser.error(f"variant names must be distinct, got {names}")
+        parser.error(f"variant and policy names must be distinct, got {names}")
+    for name, kind, rest in arms:
+        if kind == "policy" and len(rest) != len(args.seeds):
+            parser.error(f"--policy {name}: {len(rest)} checkpoint(s) for {len(args.seeds)} seed(s) {args.seeds}")
+        for path in rest if kind == "policy" else []:
+            if not Path(path).is_file():
+                parser.error(f"--policy {name}: checkpoint file not found: {path}")
 
     checkpoints: dict[str, str] = {}
-    for name, *overrides in args.variant:
-        for seed in args.seeds:
-            argv_ft = [f"pretrain_checkpoint={args.vla}", *args.common, *overrides, f"seed={seed}"]
+    for name, kind, rest in arms:
+        for i, seed in enumerate(args.seeds):
+            if kind == "policy":
+                checkpoints[f"{name}_s{seed}"] = rest[i]
+                continue
+            argv_ft = [f"pretrain_checkpoint={args.vla}", *args.common, *rest, f"seed={seed}"]
             checkpoints[f"{name}_s{seed}"] = str(finetune.main(argv_ft))
     connect()  # the local Ray the finetunes used (or a new one): the simulator actor runs there
     episodes = drive(args.vla, "IL", args.routes, args.family)
@@ -95,7 +125,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     report: dict[str, Any] = {"vla": args.vla, "seeds": args.seeds, "routes": args.routes, "family": args.family}
     report["variants"] = {}
     report["IL"] = {k: round(summarize(il)[m], 2) for k, m in METRICS.items()}
-    for name, *overrides in args.variant:
+    for name, kind, rest in arms:
         pooled: list[EpisodeResult] = []
         per_seed: dict[str, dict[str, float]] = {}
         for seed in args.seeds:
@@ -105,7 +135,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         groups[name] = pooled
         table = summarize(pooled)
         report["variants"][name] = {
-            "overrides": overrides,
+            ("overrides" if kind == "variant" else "checkpoints"): rest,
             "per_seed": per_seed,
             "mean": {k: round(table[m], 2) for k, m in METRICS.items()},
             "minus_IL_DS": difference(relabel(il, "IL", 0), pooled, "driving_score"),
