@@ -142,10 +142,24 @@ def test_close_destroys_every_actor_and_gives_the_server_its_settings_back(tmp_p
     assert not server.world.settings.synchronous_mode
 
 
-def test_each_env_of_a_host_gets_its_own_server_and_traffic_manager_port(tmp_path):
+def test_each_server_of_a_host_has_its_own_server_and_traffic_manager_port(tmp_path):
     config = carla_config(tmp_path, carla={"servers_per_host": 4})
-    ports = [(c.port, c.traffic_manager_port) for c in map(config.carla.connection_for, range(5))]
-    assert ports == [(2000, 8000), (2004, 8004), (2008, 8008), (2012, 8012), (2000, 8000)]
+    ports = [(c.port, c.traffic_manager_port) for c in map(config.carla.connection_for, range(4))]
+    assert ports == [(2000, 8000), (2004, 8004), (2008, 8008), (2012, 8012)]
+    with pytest.raises(ValueError, match="slot 4 out of range"):
+        config.carla.connection_for(4)
+
+
+def test_envs_of_one_host_claim_distinct_servers_whatever_their_global_index(tmp_path):
+    # Actors 0 and 4 of a pool with 2 envs each on one 4-server host: env indices 0 and 8 are equal mod 4.
+    config = carla_config(tmp_path, carla={"servers_per_host": 4, "slot_lock_dir": str(tmp_path / "slots")})
+    first, second = (CarlaDriveEnv(config, i, carla_module=fake_carla.module()) for i in (0, 8))
+    assert (first.connection.config.port, second.connection.config.port) == (2000, 2004)
+    first.close()  # its server is free again: the next env asking for slot 0 gets it
+    third = CarlaDriveEnv(config, 4, carla_module=fake_carla.module())
+    assert third.connection.config.port == 2000
+    second.close()
+    third.close()
 
 
 def test_backend_config_errors_name_the_key(tmp_path):

@@ -32,7 +32,7 @@ import logging
 import math
 import queue
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -48,6 +48,7 @@ from clear.envs.carla.infractions import (
 )
 from clear.envs.carla.route_plan import DenseRoute, RoutePlanner, global_route_planner
 from clear.envs.carla.route_xml import CarlaRoute, load_routes, route_by_id
+from clear.envs.carla.server_slots import ServerSlot, claim_server_slot
 from clear.envs.carla.transforms import eta_to_pedals, steer_angle_to_carla, world_to_ego
 from clear.envs.controller import WaypointController
 from clear.envs.metrics import comfort_violations
@@ -64,11 +65,14 @@ LEAD_HALF_WIDTH = 1.8  # a vehicle ahead within this lateral distance [m] is the
 class CarlaBackendConfig:
     """The CARLA side of ``DriveEnvConfig`` (``env.carla``): servers, route files, ego, traffic, timing."""
 
+    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("slot_lock_dir",)  # where a host keeps its claims
+
     connection: CarlaConnectionConfig = field(default_factory=CarlaConnectionConfig)
-    # Env i of a simulator host talks to the server at connection.port + (i % servers_per_host) * port_stride:
-    # clear.platform.carla_servers' layout (N servers per host, ports N apart) with one env per server.
+    # Server k of a simulator host listens on connection.port + k * port_stride (clear.platform.carla_servers'
+    # layout); each env claims a free one of its host (server_slots: a lock file per port in slot_lock_dir).
     servers_per_host: int = 1
     port_stride: int = 4
+    slot_lock_dir: str = "/tmp/clear-carla-slots"  # host-local: the claims of this host's envs
     # Suite name -> Leaderboard route file (1.0 or 2.0 XML); route_id indexes the file's routes in order.
     route_files: dict[str, str] = field(default_factory=dict)
     ego_blueprint: str = "vehicle.lincoln.mkz_2020"  # the leaderboard's ego
@@ -84,6 +88,8 @@ class CarlaBackendConfig:
         validate_section("connection", self.connection)
         if self.servers_per_host < 1:
             raise ConfigError(f"config key 'servers_per_host': must be >= 1, got {self.servers_per_host}")
+        if not self.slot_lock_dir:
+            raise ConfigError("config key 'slot_lock_dir': must name a host-local folder")
         if self.port_stride < 2:
             raise ConfigError(f"config key 'port_stride': must be >= 2 (rpc and streaming), got {self.port_stride}")
         top = self.connection.port + (self.servers_per_host - 1) * self.port_stride + 1
@@ -103,9 +109,11 @@ class CarlaBackendConfig:
             raise ConfigError(f"config key 'route_files': no route file for suite {suite!r} (configured: {known})")
         return self.route_files[suite]
 
-    def connection_for(self, index: int) -> CarlaConnectionConfig:
-        """The connection of env ``index`` on its host: its own server (and Traffic Manager) port."""
-        offset = (index % self.servers_per_host) * self.port_stride
+    def connection_for(self, slot: int) -> CarlaConnectionConfig:
+        """The connection to server ``slot`` of a host: its own server (and Traffic Manager) port."""
+        if not 0 <= slot < self.servers_per_host:
+            raise ValueError(f"server slot {slot} out of range for servers_per_host={self.servers_per_host}")
+        offset = slot * self.port_stride
         connection = CarlaConnectionConfig(**{**self.connection.__dict__})
         connection.port += offset
         connection.traffic_manager_port += offset
@@ -143,15 +151,21 @@ class CarlaDriveEnv(gym.Env):
         validate_section("carla", self.backend)
         self.carla = carla_module if carla_module is not None else import_carla()
         self._plan: RoutePlanner = route_planner or self._global_route_planner
-        self.connection = connection or CarlaConnection(self.backend.connection_for(index))
+        with config_section("carla"):
+            self.routes = load_routes(self.backend.route_file(config.suite))
+        # Last of the checks that can fail, so a refused config leaves no slot claimed until the process ends.
+        self.server_slot: ServerSlot | None = None
+        if connection is None:
+            with config_section("carla"):
+                self.server_slot = claim_server_slot(self.backend, index)
+            connection = CarlaConnection(self.server_slot.connection)
+        self.connection = connection
         self.ticks_per_step = self.connection.config.ticks_per_step(config.policy_frequency)
         self.tick_dt = self.connection.config.fixed_delta_seconds
         self.step_dt = 1.0 / config.policy_frequency
         self.anchors_x = np.asarray(config.anchors_x, dtype=float)
         self.action_space: gym.spaces.Box
         self.action_space, self.observation_space = drive_spaces(config)
-        with config_section("carla"):
-            self.routes = load_routes(self.backend.route_file(config.suite))
         self.controller = WaypointController(config.controller)
         self._actors: list[Any] = []
         self._sensors: list[Any] = []
@@ -485,3 +499,5 @@ class CarlaDriveEnv(gym.Env):
                 self._destroy_actors()
         finally:
             self.connection.close()
+            if self.server_slot is not None:
+                self.server_slot.release()
