@@ -11,6 +11,7 @@ CARLA 0.9.15 Python API that the env calls.
 
 from __future__ import annotations
 
+import fnmatch
 import math
 from dataclasses import dataclass, field
 from types import SimpleNamespace
@@ -61,6 +62,8 @@ class WeatherParameters:
 
 
 LaneType = SimpleNamespace(Driving="Driving")
+TrafficLightState = SimpleNamespace(Red="Red", Yellow="Yellow", Green="Green")
+VEHICLE_HALF_LENGTH = 2.45  # the Lincoln MKZ's bounding_box.extent.x
 command = SimpleNamespace(DestroyActor=lambda actor: ("destroy", actor))
 
 
@@ -108,6 +111,7 @@ class Actor:
         self.control = VehicleControl()
         self.callback: Any = None
         self.autopilot = False
+        self.bounding_box = SimpleNamespace(extent=Vector3D(VEHICLE_HALF_LENGTH, 0.9, 0.75))
 
     # vehicles
     def get_transform(self) -> Transform:
@@ -150,20 +154,48 @@ class Actor:
 
 
 class Waypoint:
-    def __init__(self, x: float, y: float, lane_id: int = -1):
+    def __init__(self, x: float, y: float, lane_id: int = -1, junctions: tuple = ()):
         self.transform = Transform(Location(x, y, 0.0), Rotation(yaw=0.0))
         self.road_id, self.lane_id, self.lane_width = 1, lane_id, LANE_WIDTH
+        self.junctions = junctions
+        self.is_intersection = any(start <= x <= end for start, end in junctions)
+
+    def next(self, distance: float) -> list[Waypoint]:
+        x = self.transform.location.x + distance
+        if x > ROAD_LENGTH:
+            return []
+        return [Waypoint(x, self.transform.location.y, self.lane_id, self.junctions)]
+
+
+@dataclass
+class TrafficLight:
+    """A light beside the road: its trigger volume (relative to it, x along the light's yaw) and state."""
+
+    id: int
+    transform: Transform
+    trigger_volume: Any
+    state: str = "Red"
+    type_id: str = "traffic.traffic_light"
+
+    def get_transform(self) -> Transform:
+        return self.transform
+
+
+class ActorList(list):
+    def filter(self, pattern: str) -> ActorList:
+        return ActorList(a for a in self if fnmatch.fnmatch(a.type_id, pattern))
 
 
 class FakeMap:
     def __init__(self, town: str):
         self.name = f"Carla/Maps/{town}"
+        self.junctions: tuple[tuple[float, float], ...] = ()  # (start x, end x) of each junction
 
     def get_waypoint(self, location: Location, project_to_road: bool = True, lane_type: Any = None) -> Any:
         lane = round(location.y / LANE_WIDTH)
         if lane not in (0, 1) or not 0.0 <= location.x <= ROAD_LENGTH:
             return None  # off the driving lanes (project_to_road=False)
-        return Waypoint(location.x, lane * LANE_WIDTH, lane_id=-1 - lane)
+        return Waypoint(location.x, lane * LANE_WIDTH, lane_id=-1 - lane, junctions=self.junctions)
 
     def get_spawn_points(self) -> list[Transform]:
         return [Transform(Location(x, 0.0, 0.3)) for x in (60.0, 120.0, 400.0)]
@@ -176,6 +208,20 @@ class FakeWorld:
         self.actors: list[Actor] = []
         self.tm_ports: set[int] = set()
         self.collisions: dict[int, tuple[str, int]] = {}
+        self.traffic_lights: list[TrafficLight] = []
+
+    def add_traffic_light(self, x: float, junction: tuple[float, float], state: str = "Red") -> TrafficLight:
+        """A light at x whose trigger volume spans the base lane (yaw 90: its x axis across the road),
+        guarding the junction ``junction`` ahead; the map gets that junction."""
+        self.map.junctions = (*self.map.junctions, junction)
+        self.next_id += 1
+        volume = SimpleNamespace(location=Location(0.0, 0.0, 0.0), extent=Vector3D(1.5, 2.0, 2.0))
+        light = TrafficLight(self.next_id, Transform(Location(x, 0.0, 0.0), Rotation(yaw=90.0)), volume, state)
+        self.traffic_lights.append(light)
+        return light
+
+    def get_actors(self) -> ActorList:
+        return ActorList([*self.actors, *self.traffic_lights])
 
     def get_map(self) -> FakeMap:
         return self.map
@@ -292,5 +338,6 @@ def module() -> SimpleNamespace:
         VehicleControl=VehicleControl,
         WeatherParameters=WeatherParameters,
         LaneType=LaneType,
+        TrafficLightState=TrafficLightState,
         command=command,
     )

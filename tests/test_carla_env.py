@@ -99,6 +99,64 @@ def test_the_leaderboard_counts_a_collision_and_drives_on(tmp_path):
     assert metrics["driving_score"] == pytest.approx(100.0 * 0.65 * metrics["min_speed_factor"])
 
 
+def drive_through_a_light(tmp_path, protocol: str, state: str):
+    server = fake_carla.FakeServer()
+    light = server.world.add_traffic_light(90.0, junction=(100.0, 110.0), state=state)
+    env, _ = make(tmp_path, server=server, protocol=protocol)
+    env.reset(seed=0, options={"route_id": 0})
+    rewards = []
+    while True:
+        _, reward, terminated, truncated, info = env.step(CRUISE)
+        rewards.append(reward)
+        if terminated or truncated:
+            return info["episode_metrics"], rewards, env, light
+
+
+def test_the_leaderboard_counts_a_red_light_once_and_drives_on(tmp_path):
+    metrics, rewards, env, light = drive_through_a_light(tmp_path, "leaderboard", "Red")
+    assert metrics["termination"] == "route_completed" and metrics["infractions"]["red_light"] == 1
+    assert not metrics["success"] and sum(r < 0 for r in rewards) == 1
+    assert metrics["driving_score"] == pytest.approx(100.0 * 0.7 * metrics["min_speed_factor"])  # LB2.0's 0.7
+    (stops,) = env.red_lights.lights  # the stop line: the last base-lane waypoint before the junction
+    assert stops.light is light and [(s.road_id, s.lane_id) for s in stops.stops] == [(1, -1)]
+    assert stops.stops[0].left == pytest.approx((99.5, -1.4)) and stops.stops[0].right == pytest.approx((99.5, 1.4))
+
+
+def test_a_green_light_is_no_infraction(tmp_path):
+    metrics, _, _, _ = drive_through_a_light(tmp_path, "leaderboard", "Green")
+    assert metrics["infractions"]["red_light"] == 0 and metrics["success"]
+
+
+def test_a_red_light_ends_a_training_episode_with_the_terminal_penalty(tmp_path):
+    metrics, rewards, env, _ = drive_through_a_light(tmp_path, "train", "Red")
+    assert metrics["termination"] == "red_light" and metrics["infractions"]["red_light"] == 1
+    assert rewards[-1] < -0.9  # - P, as CaRL's hard penalty
+    assert 101.4 < env.progress < 104.0  # right after the tail crossed the line at x = 99.5
+
+
+def test_a_red_light_for_the_other_lane_or_a_car_driving_away_is_not_run(tmp_path):
+    from clear.envs.carla.red_lights import RedLightCriterion
+
+    world = fake_carla.FakeServer().world
+    world.add_traffic_light(90.0, junction=(100.0, 110.0))
+    criterion = RedLightCriterion(world, world.map, "Red")
+    ego = world.spawn_actor(fake_carla.Blueprint("vehicle.lincoln.mkz_2020"), fake_carla.Transform())
+
+    def crossing(y: float, yaw: float, xs) -> list[bool]:
+        results = []
+        for x in xs:
+            ego.transform = fake_carla.Transform(fake_carla.Location(x, y, 0.0), fake_carla.Rotation(yaw=yaw))
+            results.append(criterion.update(ego))
+        return results
+
+    xs = [98.0 + 0.5 * i for i in range(12)]
+    assert not any(crossing(fake_carla.LANE_WIDTH, 0.0, xs))  # the neighbouring lane has no light here
+    # Heading against the lane: its tail (towards +x) sweeps over the line at x = 99.5 but the way is wrong.
+    assert not any(crossing(0.0, 180.0, [x - 4.0 for x in xs]))
+    assert sum(crossing(0.0, 0.0, xs)) == 1  # counted on the tick the tail crosses, once
+    assert criterion.last_run_id is not None
+
+
 def test_leaving_the_road_ends_a_training_episode_as_a_layout_collision(tmp_path):
     env, _ = make(tmp_path, protocol="train", action_space="control")
     env.reset(seed=0, options={"route_id": 0})

@@ -17,9 +17,10 @@ Episode rules. Progress is the ego's arc length along the dense route (never dec
 collision event (LB2.0's de-duplication) and drives on. Both end it at route completion, at a route
 deviation (farther than ``route_deviation_distance`` from the route, LB's ``InRouteTest``), when blocked
 (no progress for ``blocked_timeout_s``) and at the route's time limit (``seconds_per_metre`` x length +
-``initial_seconds``: Leaderboard 1.0's route timeout, 0.8 s/m + 5 s). Red lights and stop signs are NOT
-detected here: they need the map's trigger volumes (scenario_runner's ``RunningRedLightTest`` /
-``RunningStopTest``); ``CarlaInfractions.event`` counts them once such a criterion reports them.
+``initial_seconds``: Leaderboard 1.0's route timeout, 0.8 s/m + 5 s). Red lights are the Leaderboard's
+rule (``red_lights.RedLightCriterion``): a penalty under ``leaderboard``, the episode's end (with -P) under
+``train``. Stop signs are NOT detected yet (scenario_runner's ``RunningStopTest``); ``CarlaInfractions.event``
+counts them once such a criterion reports them.
 
 Not verified here (no CARLA server on the development machine): everything that talks to a server. The
 tests drive this env against a fake ``carla`` module that implements the calls it makes.
@@ -46,6 +47,7 @@ from clear.envs.carla.infractions import (
     lane_flags,
     new_episode_metrics,
 )
+from clear.envs.carla.red_lights import RedLightCriterion
 from clear.envs.carla.route_plan import DenseRoute, RoutePlanner, global_route_planner
 from clear.envs.carla.route_xml import CarlaRoute, load_routes, route_by_id
 from clear.envs.carla.server_slots import ServerSlot, claim_server_slot
@@ -195,6 +197,7 @@ class CarlaDriveEnv(gym.Env):
         self.ego = self._spawn_ego(world)
         self._spawn_sensors(world)
         self._spawn_traffic(world)
+        self.red_lights = RedLightCriterion(world, self.map, self.carla.TrafficLightState.Red)
         self.max_steer_deg = float(self.ego.get_physics_control().wheels[0].max_steer_angle)
         self.time = 0.0
         self.progress = 0.0
@@ -282,7 +285,7 @@ class CarlaDriveEnv(gym.Env):
             self.controller.set_command(self.anchors_x, a[:-1], a[-1], position, heading)
             self.last_command = a.copy()
         start = position.copy()
-        collided = False
+        collided = ran_red = False
         frame = 0
         for _ in range(self.ticks_per_step):
             position, heading, speed = self._pose()
@@ -298,10 +301,13 @@ class CarlaDriveEnv(gym.Env):
             location = self._location()
             self.infractions.tick(self.time, location)
             collided |= self._count_collisions(location)
-            if collided and cfg.protocol == "train":
+            if self.red_lights.update(self.ego):
+                self.infractions.event("red_light")
+                ran_red = True
+            if (collided or ran_red) and cfg.protocol == "train":
                 break
         self._image = self._camera_image(frame)
-        return self._transition(start, collided)
+        return self._transition(start, collided, ran_red)
 
     def _count_collisions(self, location: np.ndarray) -> bool:
         """Count this tick's collision events (LB2.0 de-duplication); True if one was an infraction."""
@@ -314,7 +320,7 @@ class CarlaDriveEnv(gym.Env):
             counted |= name is not None
         return counted
 
-    def _transition(self, start: np.ndarray, collided: bool):
+    def _transition(self, start: np.ndarray, collided: bool, ran_red: bool = False):
         cfg, backend = self.config, self.backend
         position, heading, speed = self._pose()
         candidate, off_route = self.dense.project(position, self.progress)
@@ -345,9 +351,11 @@ class CarlaDriveEnv(gym.Env):
             off_road=off_road,
         )
         termination: str | None = None
-        penalised = collided
+        penalised = collided or ran_red
         if cfg.protocol == "train" and collided:
             termination = "collision"
+        elif cfg.protocol == "train" and ran_red:
+            termination = "red_light"
         elif off_road:  # train only (lane_flags): CaRL ends the episode on leaving the road
             self.metrics.add_infraction("collision_layout")
             termination, penalised = "off_road", True

@@ -28,8 +28,8 @@ Leaving the road. Under ``leaderboard`` CARLA needs no ``protocol.return_to_lane
 what the ego hits (a static collision) and LB2.0 counts off-road metres as outside route lanes, so
 ``lane_flags`` passes them to ``record_step`` that way. Under ``train`` (CaRL) off-road ends the
 episode, with one ``collision_layout``, as ``protocol.contact_events`` does. Red lights and stop signs
-come from a criterion that knows the map's trigger volumes (scenario_runner's ``RunningRedLightTest`` /
-``RunningStopTest`` or the env's own), not from a sensor: this module only counts them.
+come from a criterion that knows the map's trigger volumes, not from a sensor (red lights:
+``red_lights.RedLightCriterion``, the Leaderboard's rule; stop signs: none yet): this module only counts them.
 
 Which infractions end an episode (``ends_episode``). ``leaderboard`` (LB2.0): route deviation, blocked and
 timeout; every other infraction is a penalty and the route goes on. ``train`` (CaRL, whose hard penalty
