@@ -171,7 +171,7 @@ def drive_route(env: DriveEnv, route_id: int, config: PrepConfig) -> tuple[list[
         action = env.expert_action()
         tracks.record(env)
         if step % config.sample_every == 0:
-            question, answer = random_vqa(env, rng)
+            question, answer = random_vqa(env.privileged_state(), rng)
             pending.append((step, obs, commentary(env.expert_reason), question, answer))
         before = _failures(env)
         obs, _, terminated, truncated, info = env.step(action)

@@ -160,6 +160,16 @@ class Waypoint:
         self.junctions = junctions
         self.is_intersection = any(start <= x <= end for start, end in junctions)
 
+    lane_type = "Driving"
+
+    def get_left_lane(self) -> Waypoint | None:  # lane -2 (y = +LANE_WIDTH) is right of lane -1
+        y = self.transform.location.y - LANE_WIDTH
+        return Waypoint(self.transform.location.x, y, self.lane_id + 1, self.junctions) if self.lane_id < -1 else None
+
+    def get_right_lane(self) -> Waypoint | None:
+        y = self.transform.location.y + LANE_WIDTH
+        return Waypoint(self.transform.location.x, y, self.lane_id - 1, self.junctions) if self.lane_id > -2 else None
+
     def next(self, distance: float) -> list[Waypoint]:
         x = self.transform.location.x + distance
         if x > ROAD_LENGTH:

@@ -265,3 +265,18 @@ def test_stages_refuse_what_only_the_highway_backend_has(tmp_path):
         [*carla, "suites=[longest6]", "policies.expert=null", "video.routes=[]", "route_limit=1"],
     )
     assert ok.route_ids("longest6") == [0]
+
+
+def test_privileged_state_reads_lane_lead_limit_and_command_from_the_map(tmp_path):
+    from clear.envs.language import vqa
+    from clear.envs.privileged import Privileged
+
+    env, _ = make(tmp_path, carla={"background_vehicles": 3})  # at the spawn points x = 60, 120, 400
+    env.reset(seed=0, options={"route_id": 0})
+    state = env.privileged_state()
+    assert (state.lane, state.lane_count) == (1, 2)  # the base lane, left of the second one
+    assert state.lead_gap == pytest.approx(60.0 - 2 * fake_carla.VEHICLE_HALF_LENGTH, abs=1.0)  # moved 0.4 m
+    assert state.speed_limit == pytest.approx(50.0 / 3.6) and state.command == 0
+    assert vqa(state, "lane")[1] == "Lane 1 of 2, counted from the left."
+    assert vqa(state, "speed_limit")[1] == "The speed limit is 50 km/h."
+    assert isinstance(env, Privileged) and not hasattr(env, "expert_action")  # no CARLA expert built in

@@ -124,3 +124,33 @@ def test_route_suites_draw_from_disjoint_seed_streams():
                 assert streams[a].isdisjoint(streams[b]), (a, b)
     validation, train = make_route("validation", 3), make_route("train", 3)
     assert validation.seed in streams["validation"] and validation.segments != train.segments
+
+
+def test_privileged_state_matches_the_road_the_expert_drives_on():
+    # The backend-neutral record language targets read (clear.envs.privileged), checked against a brute
+    # force over highway-env's vehicles along an expert drive with traffic.
+    from clear.envs import DriveEnv, make_env_config
+    from clear.envs.language import VQA_KINDS, vqa
+
+    env = DriveEnv(make_env_config(suite="train", route_id=2))
+    env.reset(seed=2)
+    seen_lead = 0
+    for _ in range(80):
+        state, ego = env.privileged_state(), env.ego
+        lane = env.road.network.get_lane(ego.lane_index)
+        others = [v for v in env.road.vehicles + env.road.objects if v is not ego]
+        in_lane_ahead = [v for v in others if lane.on_lane(v.position, margin=1) and ego.lane_distance_to(v) >= 0]
+        nearest = min((ego.lane_distance_to(v) - ego.LENGTH for v in in_lane_ahead), default=None)
+        if state.lead_gap is None:
+            assert nearest is None  # nothing ahead on the ego's own lane segment either
+        else:
+            seen_lead += 1  # the gap is to a real road user ahead (on the lane or its continuation)
+            assert nearest is None or state.lead_gap <= nearest + 1e-6
+            assert min(abs(ego.lane_distance_to(v) - ego.LENGTH - state.lead_gap) for v in others) < 0.5
+        assert 1 <= state.lane <= state.lane_count and state.lane == ego.lane_index[2] + 1
+        assert state.command == env.command() and COMMANDS[state.command]
+        assert all(vqa(state, kind)[1] for kind in VQA_KINDS)
+        _, _, terminated, truncated, _ = env.step(env.expert_action())
+        if terminated or truncated:
+            break
+    assert seen_lead > 0  # the drive had traffic ahead, so the lead branch was checked

@@ -37,6 +37,7 @@ from clear.envs.controller import (
     world_to_ego,
 )
 from clear.envs.metrics import EpisodeMetrics, comfort_violations
+from clear.envs.privileged import PrivilegedState
 from clear.envs.protocol import PROTOCOLS, CollisionLog, contact_events, resolve_contacts, route_end
 from clear.envs.reward import RewardConfig, soft_penalties, step_reward
 from clear.envs.roads import RouteGeometry
@@ -529,7 +530,20 @@ class DriveEnv(gym.Env):
             image = self.camera.draw_waypoints(image, self.ego, points, WAYPOINT_COLORS["plan"])
         return image
 
-    # -- privileged expert ------------------------------------------------------------------------------
+    # -- privileged state and expert (clear.envs.privileged) ---------------------------------------------
+    def privileged_state(self) -> PrivilegedState:
+        """The ground truth language targets talk about, from highway-env's lane graph."""
+        ego = self.ego
+        front, _ = self.road.neighbour_vehicles(ego, ego.lane_index)
+        lanes = len(self.geometry.network.graph[ego.lane_index[0]][ego.lane_index[1]])
+        return PrivilegedState(
+            lead_gap=None if front is None else float(ego.lane_distance_to(front) - ego.LENGTH),
+            lane=int(ego.lane_index[2]) + 1,
+            lane_count=lanes,
+            speed_limit=float(self.geometry.speed_limit_at(self.progress)),
+            command=self.command(),
+        )
+
     def expert_action(self) -> np.ndarray:
         """The privileged expert's action for the current state, in this env's action space."""
         from clear.envs.expert import PrivilegedExpert

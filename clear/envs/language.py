@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from clear.envs.privileged import PrivilegedState
+
 COMMENTARY = {
     "follow": "Following the lane at a steady speed.",
     "brake for lead": "Braking to keep a safe distance to the vehicle ahead.",
@@ -27,28 +29,23 @@ def commentary(reason: str) -> str:
     return COMMENTARY.get(reason, COMMENTARY["follow"])
 
 
-def vqa(env, kind: str) -> tuple[str, str]:
-    """One templated (question, answer) about the env's current ground truth."""
-    ego = env.ego
+def vqa(state: PrivilegedState, kind: str) -> tuple[str, str]:
+    """One templated (question, answer) about the current ground truth (any backend's ``privileged_state()``)."""
     if kind == "lead_distance":
-        front, _ = env.road.neighbour_vehicles(ego, ego.lane_index)
         question = "How far ahead is the next vehicle in the ego lane?"
-        if front is None:
+        if state.lead_gap is None:
             return question, "There is no vehicle ahead in the ego lane."
-        gap = max(ego.lane_distance_to(front) - ego.LENGTH, 0.0)
-        return question, f"The next vehicle is {gap:.0f} meters ahead."
+        return question, f"The next vehicle is {max(state.lead_gap, 0.0):.0f} meters ahead."
     if kind == "lane":
-        lanes = len(env.geometry.network.graph[ego.lane_index[0]][ego.lane_index[1]])
-        return "Which lane is the ego vehicle in?", f"Lane {ego.lane_index[2] + 1} of {lanes}, counted from the left."
+        return "Which lane is the ego vehicle in?", f"Lane {state.lane} of {state.lane_count}, counted from the left."
     if kind == "speed_limit":
-        limit = env.geometry.speed_limit_at(env.progress)
-        return "What is the speed limit?", f"The speed limit is {limit * 3.6:.0f} km/h."
+        return "What is the speed limit?", f"The speed limit is {state.speed_limit * 3.6:.0f} km/h."
     if kind == "command":
         from clear.envs.drive_env import COMMANDS
 
-        return "What does the route ask for next?", f"The route says: {COMMANDS[env.command()]}."
+        return "What does the route ask for next?", f"The route says: {COMMANDS[state.command]}."
     raise ValueError(f"unknown VQA kind {kind!r}; choose one of {VQA_KINDS}")
 
 
-def random_vqa(env, rng: np.random.Generator) -> tuple[str, str]:
-    return vqa(env, VQA_KINDS[int(rng.integers(0, len(VQA_KINDS)))])
+def random_vqa(state: PrivilegedState, rng: np.random.Generator) -> tuple[str, str]:
+    return vqa(state, VQA_KINDS[int(rng.integers(0, len(VQA_KINDS)))])

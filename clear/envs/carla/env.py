@@ -54,6 +54,7 @@ from clear.envs.carla.server_slots import ServerSlot, claim_server_slot
 from clear.envs.carla.transforms import eta_to_pedals, steer_angle_to_carla, world_to_ego
 from clear.envs.controller import WaypointController
 from clear.envs.metrics import comfort_violations
+from clear.envs.privileged import PrivilegedState
 from clear.envs.protocol import route_end
 from clear.envs.reward import soft_penalties, step_reward
 
@@ -454,6 +455,52 @@ class CarlaDriveEnv(gym.Env):
     def _drain_events(self) -> None:
         self._collisions[:] = []
         self._invasions[:] = []
+
+    # -- privileged state (clear.envs.privileged) ----------------------------------------------------------
+    def privileged_state(self) -> PrivilegedState:
+        """The ground truth language targets talk about, from CARLA's map and actors."""
+        if self.route is None:
+            raise RuntimeError("call reset() before privileged_state()")
+        position, heading, _ = self._pose()
+        driving = self.carla.LaneType.Driving
+        lane = self.map.get_waypoint(self._carla_location(), project_to_road=True, lane_type=driving)
+        left = self._same_way_lanes(lane, "get_left_lane")
+        right = self._same_way_lanes(lane, "get_right_lane")
+        return PrivilegedState(
+            lead_gap=self._lead_gap(lane, position, heading),
+            lane=left + 1,
+            lane_count=left + 1 + right,
+            speed_limit=float(self.ego.get_speed_limit()) / 3.6,
+            command=int(self.dense.commands[self.dense.index_at(self.progress)]),
+        )
+
+    def _same_way_lanes(self, lane: Any, step: str) -> int:
+        """Driving lanes beside ``lane`` on one side that run its way (CARLA: lane ids of the same sign)."""
+        count, current = 0, lane
+        for _ in range(16):  # no road has more; a map loop must not hang the env
+            current = getattr(current, step)()
+            if current is None or current.lane_type != self.carla.LaneType.Driving:
+                break
+            if (current.lane_id > 0) != (lane.lane_id > 0):
+                break
+            count += 1
+        return count
+
+    def _lead_gap(self, lane: Any, position: np.ndarray, heading: float) -> float | None:
+        """Bumper-to-bumper distance to the nearest vehicle ahead in the ego's lane, None if there is none."""
+        best: float | None = None
+        ego_half = float(self.ego.bounding_box.extent.x)
+        for other in self._others():
+            location = other.get_transform().location
+            relative = world_to_ego(np.array([[location.x, location.y]]), position, math.degrees(heading))[0]
+            if relative[0] <= 0:
+                continue
+            their = self.map.get_waypoint(location, project_to_road=True, lane_type=self.carla.LaneType.Driving)
+            if their is None or (their.road_id, their.lane_id) != (lane.road_id, lane.lane_id):
+                continue
+            gap = float(relative[0]) - ego_half - float(other.bounding_box.extent.x)
+            best = gap if best is None else min(best, gap)
+        return best
 
     # -- observation / info ------------------------------------------------------------------------------
     def target_points(self, position: np.ndarray, heading: float) -> np.ndarray:
