@@ -24,7 +24,14 @@ from clear.envs import controller
 from clear.envs.carla import connection, infractions, route_xml, transforms
 from clear.envs.carla.connection import CarlaConnection, CarlaConnectionConfig
 from clear.envs.carla.infractions import CarlaInfractions, carla_summary, new_episode_metrics
-from clear.envs.carla.route_xml import LB20_DEFAULT_WEATHER, RouteFileError, load_routes, route_by_id
+from clear.envs.carla.route_xml import (
+    LB20_DEFAULT_WEATHER,
+    RouteFileError,
+    Weather,
+    load_routes,
+    route_by_id,
+    weather_at,
+)
 from clear.envs.metrics import LB20_COEFFICIENTS, PENALTY_COEFFICIENTS, EpisodeMetrics
 from clear.sim_link import SimulatorLost, server_alive
 
@@ -99,6 +106,19 @@ def test_lb20_routes_load_with_waypoints_scenarios_and_sorted_weather(tmp_path):
     assert second.weathers[0].route_percentage == 0.0
     assert second.weathers[0].as_dict() == {"sun_altitude_angle": 70.0, "cloudiness": 50.0}
     assert second.keypoint_length == pytest.approx(20.0)
+
+
+def test_weather_between_keys_is_interpolated_as_lb20_changes_it_along_the_route(tmp_path):
+    weathers = load_routes(_write(tmp_path, LB20_FILE))[0].weathers  # 0 %: cloud 5, sun 45; 100 %: cloud 80, rain 30
+    assert weather_at(weathers, 0.0) == {"cloudiness": 5.0, "sun_altitude_angle": 45.0}
+    middle = weather_at(weathers, 40.0)
+    assert middle["cloudiness"] == pytest.approx(5.0 + 0.4 * 75.0)
+    assert middle["sun_altitude_angle"] == 45.0  # set by the earlier key only: held
+    assert "precipitation" not in middle  # set by the later key only: from 100 % on
+    assert weather_at(weathers, 100.0) == {"cloudiness": 80.0, "precipitation": 30.0}
+    late = (Weather(50.0, (("fog_density", 10.0),)), Weather(80.0, (("fog_density", 40.0),)))
+    assert weather_at(late, 10.0) == {"fog_density": 10.0} and weather_at(late, 95.0) == {"fog_density": 40.0}
+    assert weather_at((), 50.0) == {}
 
 
 def test_lb10_route_loads_x_y_z_only_and_its_single_weather(tmp_path):

@@ -280,3 +280,34 @@ def test_privileged_state_reads_lane_lead_limit_and_command_from_the_map(tmp_pat
     assert vqa(state, "lane")[1] == "Lane 1 of 2, counted from the left."
     assert vqa(state, "speed_limit")[1] == "The speed limit is 50 km/h."
     assert isinstance(env, Privileged) and not hasattr(env, "expert_action")  # no CARLA expert built in
+
+
+def test_lb20_weather_keys_change_the_servers_weather_along_the_route(tmp_path):
+    routes = tmp_path / "lb20.xml"
+    routes.write_text(
+        """<routes><route id="0" town="Town01">
+          <weathers><weather route_percentage="0" cloudiness="0"/><weather route_percentage="100" cloudiness="100"/>
+          </weathers><waypoints><position x="0" y="0" z="0"/><position x="120" y="0" z="0"/></waypoints>
+        </route></routes>"""
+    )
+    config = make_env_config(
+        backend="carla", suite="longest6", protocol="leaderboard", carla={"route_files": {"longest6": str(routes)}}
+    )
+    server = fake_carla.FakeServer()
+    env = CarlaDriveEnv(
+        config,
+        0,
+        carla_module=fake_carla.module(),
+        route_planner=fake_carla.straight_route_planner,
+        connection=CarlaConnection(config.carla.connection_for(0), client_factory=server.client),
+    )
+    env.reset(seed=0, options={"route_id": 0})
+    assert server.world.weather.values == {"cloudiness": 0.0}
+    clouds = []
+    while True:
+        *_, terminated, truncated, _ = env.step(CRUISE)
+        clouds.append(server.world.weather.values["cloudiness"])
+        if terminated or truncated:
+            break
+    assert clouds == sorted(clouds) and len(set(clouds)) > 20  # rising with the progress, step by step
+    assert clouds[-1] == int(100.0 * env.progress / env.dense.length) >= 99  # whole percents of the route

@@ -49,7 +49,7 @@ from clear.envs.carla.infractions import (
 )
 from clear.envs.carla.red_lights import RedLightCriterion
 from clear.envs.carla.route_plan import DenseRoute, RoutePlanner, global_route_planner
-from clear.envs.carla.route_xml import CarlaRoute, load_routes, route_by_id
+from clear.envs.carla.route_xml import CarlaRoute, load_routes, route_by_id, weather_at
 from clear.envs.carla.server_slots import ServerSlot, claim_server_slot
 from clear.envs.carla.transforms import eta_to_pedals, steer_angle_to_carla, world_to_ego
 from clear.envs.controller import WaypointController
@@ -190,9 +190,10 @@ class CarlaDriveEnv(gym.Env):
             route = self.routes[int(route_id)] if isinstance(route_id, int) else route_by_id(self.routes, route_id)
         self.route = route
         world = self._world_for(route.town)
-        # The route's first weather key; LB1.0 without <weather> drives CARLA's default WeatherParameters(),
-        # as the LB1.0 route parser does. LB2.0's weather changes along the route are not followed.
-        world.set_weather(self.carla.WeatherParameters(**(route.weathers[0].as_dict() if route.weathers else {})))
+        # The weather at the route's start; LB1.0 without <weather> drives CARLA's default WeatherParameters(),
+        # as the LB1.0 route parser does. LB2.0's keys change it along the route (_follow_weather).
+        self._weather_percent = 0
+        world.set_weather(self.carla.WeatherParameters(**weather_at(route.weathers, 0.0)))
         self.map = world.get_map()
         self.dense = DenseRoute.from_waypoints(self._plan(self.map, route.waypoints, self.backend.route_resolution))
         self.ego = self._spawn_ego(world)
@@ -310,6 +311,18 @@ class CarlaDriveEnv(gym.Env):
         self._image = self._camera_image(frame)
         return self._transition(start, collided, ran_red)
 
+    def _follow_weather(self) -> None:
+        """LB2.0's weather keys along the route: set the interpolated weather at each whole percent reached
+        (the leaderboard sets it every tick; a percent of a 1 km route is 10 m, a few policy steps, and each
+        set is a server call)."""
+        route = self.route
+        if route is None or len(route.weathers) < 2:
+            return
+        percent = int(100.0 * self.progress / self.dense.length)
+        if percent != self._weather_percent:
+            self._weather_percent = percent
+            self.connection.world.set_weather(self.carla.WeatherParameters(**weather_at(route.weathers, percent)))
+
     def _count_collisions(self, location: np.ndarray) -> bool:
         """Count this tick's collision events (LB2.0 de-duplication); True if one was an infraction."""
         events, self._collisions[:] = list(self._collisions), []
@@ -331,6 +344,7 @@ class CarlaDriveEnv(gym.Env):
             self._last_progress_gain_time = self.time
         self.metrics.progress = self.progress
         delta_rc = (self.progress - previous) / self.dense.length
+        self._follow_weather()
         lane = self.map.get_waypoint(
             self._carla_location(), project_to_road=False, lane_type=self.carla.LaneType.Driving
         )

@@ -62,6 +62,26 @@ class Weather:
         return dict(self.parameters)
 
 
+def weather_at(weathers: tuple[Weather, ...], route_percentage: float) -> dict[str, float]:
+    """The weather at ``route_percentage`` of a route, as LB2.0's ``RouteWeatherBehavior`` changes it:
+    linear per attribute between the keys around it, the first key's before it, the last key's after.
+
+    An attribute only one of the two keys sets is not interpolated (the other value would be CARLA's
+    default, which only the server knows): one set by the earlier key holds until the later key, one set
+    by the later key applies from it on (each key's weather applies from its ``route_percentage``).
+    """
+    if not weathers:
+        return {}
+    before = [w for w in weathers if w.route_percentage <= route_percentage]
+    after = [w for w in weathers if w.route_percentage > route_percentage]
+    if not before or not after:
+        return (before[-1] if before else after[0]).as_dict()
+    low, high = before[-1], after[0]
+    share = (route_percentage - low.route_percentage) / (high.route_percentage - low.route_percentage)
+    a, b = low.as_dict(), high.as_dict()
+    return {name: a[name] + share * (b[name] - a[name]) if name in b else a[name] for name in a}
+
+
 # The weather of an LB2.0 route without <weathers> (leaderboard 2.0 ``route_parser.parse_weather``).
 LB20_DEFAULT_WEATHER = Weather(0.0, (("sun_altitude_angle", 70.0), ("cloudiness", 50.0)))
 
