@@ -124,3 +124,33 @@ def test_open_loop_metrics_by_hand():
     assert m["l2_1s"] == pytest.approx(0.5) and m["l2_3s"] == pytest.approx(0.5)
     assert m["collision_rate_2s"] == 0.5 and m["collision_rate_1s"] == 0.0
     assert m["collision_rate"] == 0.5
+
+
+def test_distance_progress_pays_every_metre_the_same_on_every_route():
+    from clear.envs.reward import progress_term
+
+    by_route, by_distance = RewardConfig(), RewardConfig(progress="distance", progress_reference_m=400.0)
+    # 2 m of progress on a 400 m and on a 1,600 m route
+    assert progress_term(by_route, 2.0 / 400.0, 400.0) == pytest.approx(0.005)
+    assert progress_term(by_route, 2.0 / 1600.0, 1600.0) == pytest.approx(0.00125)
+    assert progress_term(by_distance, 2.0 / 400.0, 400.0) == progress_term(by_distance, 2.0 / 1600.0, 1600.0)
+    assert progress_term(by_distance, 2.0 / 1600.0, 1600.0) == pytest.approx(0.005)
+
+
+def test_a_clean_route_under_distance_progress_sums_to_its_length_over_the_reference():
+    env = _no_traffic_env(20, reward={"progress": "distance", "progress_reference_m": 100.0})
+    env.reset(seed=0)
+    rewards, info = _drive(env, env.expert_action)
+    assert info["episode_metrics"]["termination"] == "route_completed"
+    assert sum(rewards) == pytest.approx(env.geometry.length / 100.0, rel=0.3)  # vs <= 1 with delta RC
+    assert sum(rewards) > 1.5
+
+
+def test_an_unknown_progress_term_is_named():
+    from clear.config import ConfigError
+    from clear.envs import make_env_config
+
+    with pytest.raises(ConfigError, match="'reward.progress'.*'metres'"):
+        make_env_config(reward={"progress": "metres"})
+    with pytest.raises(ConfigError, match="'reward.progress_reference_m'"):
+        make_env_config(reward={"progress_reference_m": 0})

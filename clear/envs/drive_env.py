@@ -39,7 +39,7 @@ from clear.envs.controller import (
 from clear.envs.metrics import EpisodeMetrics, comfort_violations
 from clear.envs.privileged import PrivilegedState
 from clear.envs.protocol import PROTOCOLS, CollisionLog, contact_events, resolve_contacts, route_end
-from clear.envs.reward import RewardConfig, soft_penalties, step_reward
+from clear.envs.reward import RewardConfig, progress_term, soft_penalties, step_reward
 from clear.envs.roads import RouteGeometry
 from clear.envs.routes import SUITES, RouteSpec, make_route, suite_size
 from clear.envs.scenarios import NonReversing, TrafficConfigView, TrafficManager
@@ -90,6 +90,7 @@ class DriveEnvConfig:
         if self.backend not in BACKENDS:
             raise ConfigError(f"config key 'backend': {self.backend!r} is not one of {', '.join(BACKENDS)}")
         validate_section("carla", self.carla)  # its own values, checked on every backend
+        validate_section("reward", self.reward)
         if self.backend == "carla":
             with config_section("carla"):
                 self.carla.route_file(self.suite)  # names the suite when it has no route file
@@ -375,7 +376,7 @@ class DriveEnv(gym.Env):
         violations = comfort_violations(np.array(recent.speeds[-5:]), np.array(recent.headings[-5:]), self.step_dt)
         comfortable = not violations[-1:].any()
         penalties = soft_penalties(cfg.reward, ego.speed, speed_limit, self._time_to_collision(), lateral, comfortable)
-        reward = step_reward(cfg.reward, delta_rc, penalties, penalised)
+        reward = step_reward(cfg.reward, progress_term(cfg.reward, delta_rc, geometry.length), penalties, penalised)
         terminated = termination is not None and not truncated
         self.done = terminated or truncated
         info = self._info()

@@ -4,6 +4,12 @@ delta RC_t is the route completion gained this step (a fraction of the route, so
 to 1); it counts only on route lanes. Each soft penalty p^i in [floor, 1] scales the progress down:
 speeding over the posted limit, time-to-collision below a threshold, distance from the lane centre and
 discomfort. P is the terminal penalty on collision and on leaving the road, which also end the episode.
+
+``progress: distance`` (a deviation from the paper, off by default) replaces delta RC_t by the metres
+gained over ``progress_reference_m``. Why it is there: with delta RC a metre is worth 1 / route length, so
+at the speed limit one step earns 0.0029 on the median longest6 route (1,778 m) and 0.012 on the median
+training route (358 m) against the same P. On long routes a crash then costs ~345 steps of progress, so
+the policy is pushed hardest towards caution exactly where IL already times out (results/rl_diagnosis.md).
 """
 
 from __future__ import annotations
@@ -11,6 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from clear.config import ConfigError
+
+PROGRESS_TERMS = ("route", "distance")
 
 
 @dataclass
@@ -25,6 +35,15 @@ class RewardConfig:
     lane_center_range: float = 2.0  # m from the lane centre at which the centring factor hits its floor
     lane_center_floor: float = 0.5
     comfort_floor: float = 0.5  # factor applied on a step that breaks a comfort bound
+    # Progress term: route (delta RC, the paper's) | distance (metres / progress_reference_m; module doc).
+    progress: str = "route"
+    progress_reference_m: float = 358.0  # the median training route: there both terms are equal
+
+    def validate(self) -> None:
+        if self.progress not in PROGRESS_TERMS:
+            raise ConfigError(f"config key 'progress': {self.progress!r} is not one of {', '.join(PROGRESS_TERMS)}")
+        if not self.progress_reference_m > 0:
+            raise ConfigError(f"config key 'progress_reference_m': must be > 0, got {self.progress_reference_m}")
 
 
 @dataclass(frozen=True)
@@ -54,10 +73,18 @@ def soft_penalties(
     )
 
 
+def progress_term(config: RewardConfig, delta_route_completion: float, route_length: float) -> float:
+    """The progress a step is paid for: delta RC, or (``progress: distance``) metres / reference metres."""
+    if config.progress == "route":
+        return delta_route_completion
+    return delta_route_completion * route_length / config.progress_reference_m
+
+
 def step_reward(
     config: RewardConfig, delta_route_completion: float, penalties: SoftPenalties, terminal_infraction: bool
 ) -> float:
-    """r_t = delta RC_t * prod p_t - P (P only on a terminal infraction)."""
+    """r_t = delta RC_t * prod p_t - P (P only on a terminal infraction); ``delta_route_completion`` is
+    ``progress_term``'s value."""
     reward = max(delta_route_completion, 0.0) * penalties.product
     if terminal_infraction:
         reward -= config.terminal_penalty

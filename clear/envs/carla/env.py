@@ -56,7 +56,7 @@ from clear.envs.controller import WaypointController
 from clear.envs.metrics import comfort_violations
 from clear.envs.privileged import PrivilegedState
 from clear.envs.protocol import route_end
-from clear.envs.reward import soft_penalties, step_reward
+from clear.envs.reward import progress_term, soft_penalties, step_reward
 
 log = logging.getLogger(__name__)
 
@@ -388,7 +388,7 @@ class CarlaDriveEnv(gym.Env):
         penalties = soft_penalties(
             cfg.reward, speed, speed_limit, self._time_to_collision(position, heading, speed), lateral, comfortable
         )
-        reward = step_reward(cfg.reward, delta_rc, penalties, penalised)
+        reward = step_reward(cfg.reward, progress_term(cfg.reward, delta_rc, self.dense.length), penalties, penalised)
         terminated = termination is not None and not truncated
         self.done = terminated or truncated
         info = self._info()
