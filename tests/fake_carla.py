@@ -230,6 +230,14 @@ class FakeWorld:
         self.traffic_lights.append(light)
         return light
 
+    def add_stop_sign(self, x: float) -> TrafficLight:
+        """A stop sign on the base lane at x; its trigger volume is the 5 m x 3 m box around it."""
+        self.next_id += 1
+        volume = SimpleNamespace(location=Location(0.0, 0.0, 0.0), extent=Vector3D(2.5, 1.5, 2.0))
+        sign = TrafficLight(self.next_id, Transform(Location(x, 0.0, 0.0)), volume, "", type_id="traffic.stop")
+        self.traffic_lights.append(sign)
+        return sign
+
     def get_actors(self) -> ActorList:
         return ActorList([*self.actors, *self.traffic_lights])
 

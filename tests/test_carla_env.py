@@ -157,6 +157,46 @@ def test_a_red_light_for_the_other_lane_or_a_car_driving_away_is_not_run(tmp_pat
     assert criterion.last_run_id is not None
 
 
+def test_a_stop_sign_is_run_unless_the_ego_stops_in_its_area(tmp_path):
+    from clear.envs.carla.stop_signs import StopSignCriterion
+
+    world = fake_carla.FakeServer().world
+    world.add_stop_sign(60.0)
+    ego = world.spawn_actor(fake_carla.Blueprint("vehicle.lincoln.mkz_2020"), fake_carla.Transform())
+
+    def drive_by(criterion, speeds) -> list[bool]:
+        ran = []
+        for x, speed in speeds:
+            ego.transform = fake_carla.Transform(fake_carla.Location(x, 0.0, 0.0))
+            ego.speed = speed
+            ran.append(criterion.update(ego))
+        return ran
+
+    through = [(float(x), 10.0) for x in range(20, 100)]
+    ran = drive_by(StopSignCriterion(world, world.map), through)
+    assert sum(ran) == 1 and ran.index(True) == 63 - 20  # counted once, as the ego leaves the sign's area
+    halted = [(float(x), 10.0) for x in range(20, 59)] + [(59.0, 0.0)] + [(float(x), 5.0) for x in range(60, 100)]
+    assert not any(drive_by(StopSignCriterion(world, world.map), halted))  # stopped inside: no infraction
+    short = [(float(x), 10.0) for x in range(20, 57)] + [(57.0, 0.0)] + [(float(x), 5.0) for x in range(58, 100)]
+    assert not any(drive_by(StopSignCriterion(world, world.map), short))  # stopped before it (in its influence)
+
+
+def test_the_leaderboard_counts_a_stop_sign_and_training_ends_on_it(tmp_path):
+    for protocol in ("leaderboard", "train"):
+        server = fake_carla.FakeServer()
+        server.world.add_stop_sign(60.0)
+        env, _ = make(tmp_path, server=server, protocol=protocol)
+        env.reset(seed=0, options={"route_id": 0})
+        _, reward, _, _, info = drive(env, CRUISE)
+        metrics = info["episode_metrics"]
+        assert metrics["infractions"]["stop_sign"] == 1, protocol
+        if protocol == "train":
+            assert metrics["termination"] == "stop_sign" and reward < -0.9
+        else:
+            assert metrics["termination"] == "route_completed"
+            assert metrics["driving_score"] == pytest.approx(100.0 * 0.8 * metrics["min_speed_factor"])
+
+
 def test_leaving_the_road_ends_a_training_episode_as_a_layout_collision(tmp_path):
     env, _ = make(tmp_path, protocol="train", action_space="control")
     env.reset(seed=0, options={"route_id": 0})

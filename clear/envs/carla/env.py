@@ -19,8 +19,7 @@ deviation (farther than ``route_deviation_distance`` from the route, LB's ``InRo
 (no progress for ``blocked_timeout_s``) and at the route's time limit (``seconds_per_metre`` x length +
 ``initial_seconds``: Leaderboard 1.0's route timeout, 0.8 s/m + 5 s). Red lights are the Leaderboard's
 rule (``red_lights.RedLightCriterion``): a penalty under ``leaderboard``, the episode's end (with -P) under
-``train``. Stop signs are NOT detected yet (scenario_runner's ``RunningStopTest``); ``CarlaInfractions.event``
-counts them once such a criterion reports them.
+``train``; stop signs likewise by scenario_runner's ``RunningStopTest`` rule (``stop_signs``).
 
 Not verified here (no CARLA server on the development machine): everything that talks to a server. The
 tests drive this env against a fake ``carla`` module that implements the calls it makes.
@@ -51,6 +50,7 @@ from clear.envs.carla.red_lights import RedLightCriterion
 from clear.envs.carla.route_plan import DenseRoute, RoutePlanner, global_route_planner
 from clear.envs.carla.route_xml import CarlaRoute, load_routes, route_by_id, weather_at
 from clear.envs.carla.server_slots import ServerSlot, claim_server_slot
+from clear.envs.carla.stop_signs import StopSignCriterion
 from clear.envs.carla.transforms import eta_to_pedals, steer_angle_to_carla, world_to_ego
 from clear.envs.controller import WaypointController
 from clear.envs.metrics import comfort_violations
@@ -200,6 +200,7 @@ class CarlaDriveEnv(gym.Env):
         self._spawn_sensors(world)
         self._spawn_traffic(world)
         self.red_lights = RedLightCriterion(world, self.map, self.carla.TrafficLightState.Red)
+        self.stop_signs = StopSignCriterion(world, self.map)
         self.max_steer_deg = float(self.ego.get_physics_control().wheels[0].max_steer_angle)
         self.time = 0.0
         self.progress = 0.0
@@ -287,7 +288,8 @@ class CarlaDriveEnv(gym.Env):
             self.controller.set_command(self.anchors_x, a[:-1], a[-1], position, heading)
             self.last_command = a.copy()
         start = position.copy()
-        collided = ran_red = False
+        collided = False
+        broke_rule: str | None = None  # a traffic rule's infraction this step (red light, stop sign)
         frame = 0
         for _ in range(self.ticks_per_step):
             position, heading, speed = self._pose()
@@ -303,13 +305,14 @@ class CarlaDriveEnv(gym.Env):
             location = self._location()
             self.infractions.tick(self.time, location)
             collided |= self._count_collisions(location)
-            if self.red_lights.update(self.ego):
-                self.infractions.event("red_light")
-                ran_red = True
-            if (collided or ran_red) and cfg.protocol == "train":
+            for name, criterion in (("red_light", self.red_lights), ("stop_sign", self.stop_signs)):
+                if criterion.update(self.ego):
+                    self.infractions.event(name)
+                    broke_rule = name
+            if (collided or broke_rule) and cfg.protocol == "train":
                 break
         self._image = self._camera_image(frame)
-        return self._transition(start, collided, ran_red)
+        return self._transition(start, collided, broke_rule)
 
     def _follow_weather(self) -> None:
         """LB2.0's weather keys along the route: set the interpolated weather at each whole percent reached
@@ -334,7 +337,7 @@ class CarlaDriveEnv(gym.Env):
             counted |= name is not None
         return counted
 
-    def _transition(self, start: np.ndarray, collided: bool, ran_red: bool = False):
+    def _transition(self, start: np.ndarray, collided: bool, broke_rule: str | None = None):
         cfg, backend = self.config, self.backend
         position, heading, speed = self._pose()
         candidate, off_route = self.dense.project(position, self.progress)
@@ -366,11 +369,11 @@ class CarlaDriveEnv(gym.Env):
             off_road=off_road,
         )
         termination: str | None = None
-        penalised = collided or ran_red
+        penalised = collided or broke_rule is not None
         if cfg.protocol == "train" and collided:
             termination = "collision"
-        elif cfg.protocol == "train" and ran_red:
-            termination = "red_light"
+        elif cfg.protocol == "train" and broke_rule is not None:
+            termination = broke_rule  # CaRL ends the episode at a red light or stop sign (TRAIN_ENDING)
         elif off_road:  # train only (lane_flags): CaRL ends the episode on leaving the road
             self.metrics.add_infraction("collision_layout")
             termination, penalised = "off_road", True

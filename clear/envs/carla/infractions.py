@@ -29,7 +29,8 @@ what the ego hits (a static collision) and LB2.0 counts off-road metres as outsi
 ``lane_flags`` passes them to ``record_step`` that way. Under ``train`` (CaRL) off-road ends the
 episode, with one ``collision_layout``, as ``protocol.contact_events`` does. Red lights and stop signs
 come from a criterion that knows the map's trigger volumes, not from a sensor (red lights:
-``red_lights.RedLightCriterion``, the Leaderboard's rule; stop signs: none yet): this module only counts them.
+``red_lights.RedLightCriterion``, the Leaderboard's rule; stop signs: ``stop_signs.StopSignCriterion``,
+scenario_runner's ``RunningStopTest`` rule): this module only counts them.
 
 Which infractions end an episode (``ends_episode``). ``leaderboard`` (LB2.0): route deviation, blocked and
 timeout; every other infraction is a penalty and the route goes on. ``train`` (CaRL, whose hard penalty
