@@ -86,9 +86,10 @@ BAD_VALUE: dict[type, tuple[str, str]] = {
     AblationConfig: ("seeds", "0"),
     CarlaBackendConfig: ("servers_per_host", "0"),
     CarlaConnectionConfig: ("retries", "-1"),
+    RewardConfig: ("progress", "metres"),
 }
 # Sections that have no value a validator checks (an unknown key in them still fails by its full name).
-UNVALIDATED = {FullConfig, AblateConfig, ControllerConfig, RewardConfig}
+UNVALIDATED = {FullConfig, AblateConfig, ControllerConfig}
 
 
 def sections(schema: type, prefix: str = "") -> typing.Iterator[tuple[str, type]]:

@@ -8,6 +8,7 @@ from clear.config import ConfigError
 from clear.platform.job_paths import (
     JOB_CONFIG_ENV_VAR,
     check_job_paths,
+    check_posix_storage,
     in_ray_working_dir_copy,
     ray_job_submission_id,
     relative_tracking_path,
@@ -90,3 +91,12 @@ def test_detection_uses_the_process_environment(monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(ConfigError, match="config key 'prep.output_dir'"):
         check_job_paths({"prep.output_dir": "runs/data"}, "http://127.0.0.1:5000")
+
+
+def test_a_storage_uri_as_the_runs_folder_is_refused_in_and_out_of_a_job():
+    # It used to become a local folder named "s3:/bucket/clear" under the working directory.
+    for uri in ("s3://bucket/clear", "gs://bucket/runs", "file:///mnt/clear"):
+        with pytest.raises(ConfigError, match=r"config key 'finetune.runs_root': .* is a storage URI.*POSIX"):
+            check_posix_storage("finetune.runs_root", uri)
+    check_posix_storage("runs_root", "/mnt/clear/runs")
+    check_posix_storage("runs_root", "runs")  # relative paths are check_job_paths' business

@@ -102,7 +102,7 @@ def check_job_paths(
             raise ConfigError(
                 f"config key '{key}': relative path {str(value)!r} in a Ray job would land in Ray's temporary "
                 f"copy of the working dir ({where}); pass an absolute path on storage every node sees "
-                f"(e.g. /mnt/shared/clear/{value}) or a storage URI"
+                f"(e.g. /mnt/shared/clear/{value})"
             )
     relative = relative_tracking_path(tracking_uri)
     if relative is not None:
@@ -113,11 +113,27 @@ def check_job_paths(
         )
 
 
+def check_posix_storage(key: str, value: str) -> None:
+    """Refuse a storage URI where a stage needs a filesystem path.
+
+    Stage folders are published by atomic rename and guarded by file locks (``clear.platform.stages``), which
+    object stores do not offer; a URI given as a path would silently become a local folder named
+    ``s3:/bucket/...``. On a cluster, mount shared storage (NFS, EFS, Lustre) at the same path on every node.
+    """
+    if _has_scheme(value):
+        raise ConfigError(
+            f"config key '{key}': {value!r} is a storage URI, but stage folders need a POSIX filesystem "
+            "(atomic renames, file locks); mount the storage on every node (e.g. NFS at /mnt/clear) and pass "
+            "that path. Object-store URIs are not supported as the runs folder."
+        )
+
+
 def check_stage_paths(config: Any, prefix: str = "") -> None:
     """``check_job_paths`` for a stage config's outputs: ``runs_root`` and, with a sqlite store, the
     artifact root (a tracking server keeps artifacts itself). Call it before the paths are resolved."""
     tracking = config.tracking
     key = f"{prefix}tracking.tracking_uri"
+    check_posix_storage(f"{prefix}runs_root", str(config.runs_root))
     check_job_paths({f"{prefix}runs_root": config.runs_root}, tracking.tracking_uri, tracking_key=key)
     if str(tracking.tracking_uri).startswith("sqlite:"):  # (checked after the store itself, which names the fix)
         check_job_paths({f"{prefix}tracking.artifact_root": tracking.artifact_root}, tracking.tracking_uri)
