@@ -68,16 +68,17 @@ def difference(a: Sequence[EpisodeResult], b: Sequence[EpisodeResult], metric: s
     return {"mean": round(d.mean, 2), "ci_low": round(d.low, 2), "ci_high": round(d.high, 2), "routes": d.routes}
 
 
-def arms_in_command_line_order(
-    argv: Sequence[str], variants: list[list[str]], policies: list[list[str]]
-) -> list[tuple[str, str, list[str]]]:
-    """(name, "variant" | "policy", overrides or checkpoint paths) in the order given: the first is the reference."""
-    order = [a for a in argv if a in ("--variant", "--policy")]
-    queues = {"--variant": iter(variants), "--policy": iter(policies)}
-    return [(v[0], flag.removeprefix("--"), v[1:]) for flag in order for v in [next(queues[flag])]]
+class ArmAction(argparse.Action):
+    """Collect --variant and --policy arms into one list, in command-line order (the first is the reference)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        arms = list(getattr(namespace, "arms", None) or [])
+        name, *rest = values
+        arms.append((name, self.dest, rest))  # dest: "variant" (finetune, then drive) or "policy" (drive)
+        namespace.arms = arms
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--vla", required=True, help="the IL checkpoint (pretrain's vla.pt)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -88,14 +89,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "--family", default=None, help="only validation routes of this generator family (longest6: the long routes)"
     )
     parser.add_argument(
-        "--variant", nargs="+", action="append", default=[], metavar="NAME [KEY=VALUE ...]", help="finetune, then drive"
+        "--variant", nargs="+", action=ArmAction, metavar="NAME [KEY=VALUE ...]", help="finetune, then drive"
     )
-    parser.add_argument(
-        "--policy", nargs="+", action="append", default=[], metavar="NAME PATH", help="drive these (one per seed)"
-    )
+    parser.add_argument("--policy", nargs="+", action=ArmAction, metavar="NAME PATH", help="drive these (one per seed)")
+    parser.set_defaults(arms=[])
     parser.add_argument("--common", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every variant")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = build_parser()
     args = parser.parse_args(argv)
-    arms = arms_in_command_line_order(argv if argv is not None else sys.argv[1:], args.variant, args.policy)
+    arms: list[tuple[str, str, list[str]]] = args.arms
     names = [name for name, _, _ in arms]
     if not arms:
         parser.error("give at least one --variant or --policy")

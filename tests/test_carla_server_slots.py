@@ -66,5 +66,25 @@ def test_an_unusable_lock_folder_is_named(tmp_path):
     config = CarlaBackendConfig(servers_per_host=1, slot_lock_dir=str(blocker / "slots"))
     with pytest.raises(ConfigError, match="'slot_lock_dir': cannot create"):
         claim_server_slot(config, 0)
-    with pytest.raises(ConfigError, match="'slot_lock_dir'"):
-        CarlaBackendConfig(slot_lock_dir="").validate()
+    with pytest.raises(ConfigError, match="'slot_lock_dir': must be an absolute path, got 'slots'"):
+        CarlaBackendConfig(slot_lock_dir="slots").validate()
+    taken = tmp_path / "taken"
+    taken.mkdir()
+    (taken / "127.0.0.1-2000.lock").mkdir()  # not a file: cannot be opened as a lock
+    with pytest.raises(ConfigError, match="'slot_lock_dir': cannot open"):
+        claim_server_slot(CarlaBackendConfig(servers_per_host=1, slot_lock_dir=str(taken)), 0)
+
+
+def test_an_env_refused_after_its_routes_load_holds_no_server(tmp_path):
+    import fake_carla  # tests/fake_carla.py
+    from test_carla_env import carla_config
+
+    from clear.envs.carla.env import CarlaDriveEnv
+
+    slots = {"servers_per_host": 1, "slot_lock_dir": str(tmp_path / "slots")}
+    bad = carla_config(tmp_path, carla={**slots, "connection": {"fixed_delta_seconds": 0.03}})  # 0.2 s / 0.03
+    with pytest.raises(ConfigError, match="fixed_delta_seconds"):
+        CarlaDriveEnv(bad, 0, carla_module=fake_carla.module())
+    env = CarlaDriveEnv(carla_config(tmp_path, carla=slots), 0, carla_module=fake_carla.module())  # the one server
+    assert env.server_slot is not None and env.server_slot.held
+    env.close()

@@ -95,8 +95,10 @@ def test_detection_uses_the_process_environment(monkeypatch, tmp_path):
 
 def test_a_storage_uri_as_the_runs_folder_is_refused_in_and_out_of_a_job():
     # It used to become a local folder named "s3:/bucket/clear" under the working directory.
-    for uri in ("s3://bucket/clear", "gs://bucket/runs", "file:///mnt/clear"):
+    for uri in ("s3://bucket/clear", "gs://bucket/runs"):
         with pytest.raises(ConfigError, match=r"config key 'finetune.runs_root': .* is a storage URI.*POSIX"):
             check_posix_storage("finetune.runs_root", uri)
+    with pytest.raises(ConfigError, match=r"'runs_root': 'file:///mnt/clear' is a URI; pass the plain path '/mnt"):
+        check_posix_storage("runs_root", "file:///mnt/clear")
     check_posix_storage("runs_root", "/mnt/clear/runs")
     check_posix_storage("runs_root", "runs")  # relative paths are check_job_paths' business

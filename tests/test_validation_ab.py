@@ -19,10 +19,16 @@ def validation_ab():
     return module
 
 
-def test_arms_keep_command_line_order_across_both_flags(validation_ab):
-    argv = ["--vla", "v.pt", "--policy", "old", "a.pt", "--variant", "new", "ppo.lr=1", "--policy", "ctl", "c.pt"]
-    arms = validation_ab.arms_in_command_line_order(argv, [["new", "ppo.lr=1"]], [["old", "a.pt"], ["ctl", "c.pt"]])
-    assert arms == [("old", "policy", ["a.pt"]), ("new", "variant", ["ppo.lr=1"]), ("ctl", "policy", ["c.pt"])]
+def test_arms_keep_command_line_order_across_both_flags_and_spellings(validation_ab):
+    argv = ["--vla", "v.pt", "--policy", "old", "a.pt", "--var", "new", "ppo.lr=1"]
+    argv += ["--variant=newer", "--policy", "ctl", "c.pt"]  # an abbreviation and the = form are arms too
+    arms = validation_ab.build_parser().parse_args(argv).arms
+    assert arms == [
+        ("old", "policy", ["a.pt"]),
+        ("new", "variant", ["ppo.lr=1"]),
+        ("newer", "variant", []),
+        ("ctl", "policy", ["c.pt"]),
+    ]
 
 
 def test_a_policy_arm_needs_one_existing_checkpoint_per_seed(validation_ab, tmp_path, capsys):

@@ -7,9 +7,10 @@ discomfort. P is the terminal penalty on collision and on leaving the road, whic
 
 ``progress: distance`` (a deviation from the paper, off by default) replaces delta RC_t by the metres
 gained over ``progress_reference_m``. Why it is there: with delta RC a metre is worth 1 / route length, so
-at the speed limit one step earns 0.0029 on the median longest6 route (1,778 m) and 0.012 on the median
-training route (358 m) against the same P. On long routes a crash then costs ~345 steps of progress, so
-the policy is pushed hardest towards caution exactly where IL already times out (results/rl_diagnosis.md).
+one 0.2 s step at the route's speed limit earns 0.0029 on the median longest6 route (1,778 m, ~26 m/s)
+and 0.012 on the median training route (358 m, ~21 m/s) against the same P. On long routes a crash then
+costs ~345 steps of progress, so the policy is pushed hardest towards caution exactly where IL already
+times out (results/rl_diagnosis.md).
 """
 
 from __future__ import annotations

@@ -102,7 +102,7 @@ def check_job_paths(
             raise ConfigError(
                 f"config key '{key}': relative path {str(value)!r} in a Ray job would land in Ray's temporary "
                 f"copy of the working dir ({where}); pass an absolute path on storage every node sees "
-                f"(e.g. /mnt/shared/clear/{value})"
+                f"(e.g. /mnt/shared/clear/{value})" + (" or a storage URI" if key.endswith("artifact_root") else "")
             )
     relative = relative_tracking_path(tracking_uri)
     if relative is not None:
@@ -120,6 +120,8 @@ def check_posix_storage(key: str, value: str) -> None:
     object stores do not offer; a URI given as a path would silently become a local folder named
     ``s3:/bucket/...``. On a cluster, mount shared storage (NFS, EFS, Lustre) at the same path on every node.
     """
+    if value.startswith("file://"):
+        raise ConfigError(f"config key '{key}': {value!r} is a URI; pass the plain path {value[len('file://') :]!r}")
     if _has_scheme(value):
         raise ConfigError(
             f"config key '{key}': {value!r} is a storage URI, but stage folders need a POSIX filesystem "

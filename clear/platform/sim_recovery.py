@@ -46,6 +46,8 @@ log = logging.getLogger(__name__)
 RECOVERY_STREAM = 2**31 - 1
 # Pause between polls while Ray restarts a dead actor.
 _RESTART_POLL_S = 0.05
+# Longest wait for the GCS to count a restart after ray.kill (measured: ~30 ms on an idle machine).
+_KILL_SEEN_TIMEOUT_S = 10.0
 
 
 class SimulatorUnavailable(RuntimeError):
@@ -245,12 +247,14 @@ class ActorRecovery(PoolLayout):
         ray.kill(actor, no_restart=False)
         if restarts_before is None:  # no GCS view: _recover's retries are all that is left
             return
-        deadline = time.monotonic() + self.config.restart_timeout_s
+        # Tens of ms in practice; past the bound _recover's own wait and retries take over (with a warning).
+        deadline = time.monotonic() + min(self.config.restart_timeout_s, _KILL_SEEN_TIMEOUT_S)
         while time.monotonic() < deadline:
             restarts = gcs_actor_field(actor_id, "NumRestarts")
             if gcs_actor_field(actor_id, "State") == "DEAD" or restarts is None or restarts > restarts_before:
                 return
             time.sleep(_RESTART_POLL_S)
+        log.warning("simulator actor %d: no restart in the GCS %.0f s after kill", actor_index, _KILL_SEEN_TIMEOUT_S)
 
     def _recover(self, actor_index: int, seeds: Sequence[int | None], failure: _Failure) -> list[tuple[Any, dict]]:
         """Wait for Ray to restart the actor, then reset its envs with ``seeds``; return the reset replies."""

@@ -30,6 +30,7 @@ from __future__ import annotations
 import importlib
 import logging
 import math
+import os
 import queue
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -91,8 +92,8 @@ class CarlaBackendConfig:
         validate_section("connection", self.connection)
         if self.servers_per_host < 1:
             raise ConfigError(f"config key 'servers_per_host': must be >= 1, got {self.servers_per_host}")
-        if not self.slot_lock_dir:
-            raise ConfigError("config key 'slot_lock_dir': must name a host-local folder")
+        if not os.path.isabs(self.slot_lock_dir):  # relative: envs of jobs in different dirs would not see each other
+            raise ConfigError(f"config key 'slot_lock_dir': must be an absolute path, got {self.slot_lock_dir!r}")
         if self.port_stride < 2:
             raise ConfigError(f"config key 'port_stride': must be >= 2 (rpc and streaming), got {self.port_stride}")
         top = self.connection.port + (self.servers_per_host - 1) * self.port_stride + 1
@@ -156,20 +157,25 @@ class CarlaDriveEnv(gym.Env):
         self._plan: RoutePlanner = route_planner or self._global_route_planner
         with config_section("carla"):
             self.routes = load_routes(self.backend.route_file(config.suite))
-        # Last of the checks that can fail, so a refused config leaves no slot claimed until the process ends.
-        self.server_slot: ServerSlot | None = None
-        if connection is None:
-            with config_section("carla"):
-                self.server_slot = claim_server_slot(self.backend, index)
-            connection = CarlaConnection(self.server_slot.connection)
-        self.connection = connection
-        self.ticks_per_step = self.connection.config.ticks_per_step(config.policy_frequency)
-        self.tick_dt = self.connection.config.fixed_delta_seconds
+        timing = connection.config if connection is not None else self.backend.connection
+        self.ticks_per_step = timing.ticks_per_step(config.policy_frequency)
+        self.tick_dt = timing.fixed_delta_seconds
         self.step_dt = 1.0 / config.policy_frequency
         self.anchors_x = np.asarray(config.anchors_x, dtype=float)
         self.action_space: gym.spaces.Box
         self.action_space, self.observation_space = drive_spaces(config)
         self.controller = WaypointController(config.controller)
+        # After every check that can refuse the config, so a refused env holds no server of its host.
+        self.server_slot: ServerSlot | None = None
+        if connection is None:
+            with config_section("carla"):
+                self.server_slot = claim_server_slot(self.backend, index)
+            try:
+                connection = CarlaConnection(self.server_slot.connection)
+            except BaseException:
+                self.server_slot.release()
+                raise
+        self.connection = connection
         self._actors: list[Any] = []
         self._sensors: list[Any] = []
         self.route: CarlaRoute | None = None
@@ -481,6 +487,8 @@ class CarlaDriveEnv(gym.Env):
         position, heading, _ = self._pose()
         driving = self.carla.LaneType.Driving
         lane = self.map.get_waypoint(self._carla_location(), project_to_road=True, lane_type=driving)
+        if lane is None:  # no driving lane anywhere near (project_to_road found none)
+            raise RuntimeError("privileged_state(): the ego is on no driving lane of the map")
         left = self._same_way_lanes(lane, "get_left_lane")
         right = self._same_way_lanes(lane, "get_right_lane")
         return PrivilegedState(

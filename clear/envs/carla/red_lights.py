@@ -84,11 +84,12 @@ def stop_waypoints(light: Any, world_map: Any) -> tuple[tuple[float, float], lis
     volume = light.trigger_volume
     dx, dy = rotate(volume.location.x, volume.location.y, base.rotation.yaw)
     centre = (base.location.x + dx, base.location.y + dy)
+    z = base.location.z + volume.location.z  # the volume's height, not the pole's: multi-level maps
     extent = volume.extent.x
     found: list[Any] = []
     for x in np.arange(-TRIGGER_SHRINK * extent, TRIGGER_SHRINK * extent, 1.0):
         px, py = rotate(float(x), 0.0, base.rotation.yaw)
-        location = type(base.location)(x=centre[0] + px, y=centre[1] + py, z=base.location.z)
+        location = type(base.location)(x=centre[0] + px, y=centre[1] + py, z=z)
         waypoint = world_map.get_waypoint(location)
         if waypoint is None:
             continue

@@ -59,14 +59,23 @@ def claim_server_slot(backend: CarlaBackendConfig, preferred: int) -> ServerSlot
     for k in [(preferred + j) % n for j in range(n)]:
         connection = backend.connection_for(k)
         lock_path = folder / f"{connection.host}-{connection.port}.lock"
-        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as error:
+            raise ConfigError(f"config key 'slot_lock_dir': cannot open {lock_path}: {error}") from error
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
             continue
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())  # who holds it, for a person looking at the folder
+        except OSError as error:
+            os.close(fd)
+            raise ConfigError(f"config key 'slot_lock_dir': cannot lock {lock_path}: {error}") from error
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())  # who holds it, for a person looking at the folder
+        except OSError:
+            pass  # the lock is what counts; the pid is a courtesy
         return ServerSlot(k, connection, lock_path, fd)
     raise ConfigError(
         f"config key 'servers_per_host': all {n} CARLA server slots of host {socket.gethostname()} are taken "
