@@ -92,7 +92,7 @@ class FinetuneConfig:
     # 20,480 samples in two runs whose initial policies differed (then unseeded).
     ppo: PPOConfig = field(
         default_factory=lambda: PPOConfig(
-            total_batch=512, minibatch=128, lr=1e-3, lr_schedule="linear", epochs=8, gamma=0.999, ent_coef=0.0
+            total_batch=512, minibatch=128, lr=1e-3, lr_schedule="constant", epochs=8, gamma=0.999, ent_coef=0.0
         )
     )
     policy: PolicyConfig = field(default_factory=lambda: PolicyConfig(init_concentration=30.0))

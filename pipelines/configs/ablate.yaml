@@ -33,8 +33,7 @@ ablation:
   scale: 1.0        # multiplies every arm's samples: the ladder keeps its 1 : 4 : 10
   action_spaces: [waypoint, control]   # at finetune.total_samples each
   # The paper's 10M / 40M / 100M points at local size, 1 : 4 : 10. Updates 8 / 16 / 40 at 8 epochs:
-  # 256 / 512 / 1280 minibatch steps. The top point is runs E3 / E4 (lr now annealed linearly) of
-  # results/rl_diagnosis.md.
+  # 256 / 512 / 1280 minibatch steps. The top point is runs E3 / E4 of results/rl_diagnosis.md.
   ladder:
     - {name: 10M, total_samples: 2048, total_batch: 256, minibatch: 64}
     - {name: 40M, total_samples: 8192, total_batch: 512, minibatch: 128}

@@ -26,13 +26,11 @@ ppo:
   gamma: 0.999          # at 0.99, 5 Hz, putting off a crash one step pays more than a step's progress on long routes
   gae_lambda: 0.95
   lr: 1.0e-3
-  # Annealed to 0 over the run: on validation routes (3 seeds x 10 routes, 20,480 samples) val DS 55.9
-  # (seeds 59.4 / 45.1 / 63.4) against 49.1 at a constant lr (70.7 / 24.8 / 51.7), IL 45.9; linear - IL
-  # +10.0, 95 % CI [1.0, 18.4]. scripts/validation_ab.py, results/rl_diagnosis.md ("lr schedule").
-  # NOT confirmed on longest6: the second reproduction's waypoint top point scored DS 8.9 there (constant
-  # lr: 21.8; IL 14.6), results/reproduction.md. That mini-suite has 2 long routes in 10; re-decide on
-  # validation.family=longest6.
-  lr_schedule: linear
+  # Constant, decided on the validation stream's long routes (validation.family=longest6, 6 routes x 3
+  # seeds, 20,480 samples, results/rl_diagnosis.md "Long-route validation"): val DS 18.3 against 11.6
+  # annealed linearly (linear - constant -6.7, 95 % CI [-19.3, 5.3]), IL 2.7. The mixed mini-suite (routes
+  # 0-9, 8 of them short) had preferred linear (55.9 vs 49.1) and did not predict longest6.
+  lr_schedule: constant
   ent_coef: 0.0         # 0.01 held alpha + beta near 10: 0.6 m lateral noise, 80 % of training episodes off-road
 policy:
   action_space: waypoint
