@@ -154,27 +154,30 @@ class Actor:
 
 
 class Waypoint:
-    def __init__(self, x: float, y: float, lane_id: int = -1, junctions: tuple = ()):
+    def __init__(self, x: float, y: float, lane_id: int = -1, junctions: tuple = (), road_split: float = ROAD_LENGTH):
         self.transform = Transform(Location(x, y, 0.0), Rotation(yaw=0.0))
-        self.road_id, self.lane_id, self.lane_width = 1, lane_id, LANE_WIDTH
-        self.junctions = junctions
+        # Road 1 up to road_split, road 2 after it (a road boundary on the straight, as between OpenDRIVE roads).
+        self.road_id, self.lane_id, self.lane_width = (1 if x < road_split else 2), lane_id, LANE_WIDTH
+        self.junctions, self.road_split = junctions, road_split
         self.is_intersection = any(start <= x <= end for start, end in junctions)
 
     lane_type = "Driving"
 
     def get_left_lane(self) -> Waypoint | None:  # lane -2 (y = +LANE_WIDTH) is right of lane -1
         y = self.transform.location.y - LANE_WIDTH
-        return Waypoint(self.transform.location.x, y, self.lane_id + 1, self.junctions) if self.lane_id < -1 else None
+        x = self.transform.location.x
+        return Waypoint(x, y, self.lane_id + 1, self.junctions, self.road_split) if self.lane_id < -1 else None
 
     def get_right_lane(self) -> Waypoint | None:
         y = self.transform.location.y + LANE_WIDTH
-        return Waypoint(self.transform.location.x, y, self.lane_id - 1, self.junctions) if self.lane_id > -2 else None
+        x = self.transform.location.x
+        return Waypoint(x, y, self.lane_id - 1, self.junctions, self.road_split) if self.lane_id > -2 else None
 
     def next(self, distance: float) -> list[Waypoint]:
         x = self.transform.location.x + distance
         if x > ROAD_LENGTH:
             return []
-        return [Waypoint(x, self.transform.location.y, self.lane_id, self.junctions)]
+        return [Waypoint(x, self.transform.location.y, self.lane_id, self.junctions, self.road_split)]
 
 
 @dataclass
@@ -200,12 +203,13 @@ class FakeMap:
     def __init__(self, town: str):
         self.name = f"Carla/Maps/{town}"
         self.junctions: tuple[tuple[float, float], ...] = ()  # (start x, end x) of each junction
+        self.road_split = ROAD_LENGTH  # where road 1 ends and road 2 begins
 
     def get_waypoint(self, location: Location, project_to_road: bool = True, lane_type: Any = None) -> Any:
         lane = round(location.y / LANE_WIDTH)
         if lane not in (0, 1) or not 0.0 <= location.x <= ROAD_LENGTH:
             return None  # off the driving lanes (project_to_road=False)
-        return Waypoint(location.x, lane * LANE_WIDTH, lane_id=-1 - lane, junctions=self.junctions)
+        return Waypoint(location.x, lane * LANE_WIDTH, -1 - lane, self.junctions, self.road_split)
 
     def get_spawn_points(self) -> list[Transform]:
         return [Transform(Location(x, 0.0, 0.3)) for x in (60.0, 120.0, 400.0)]

@@ -320,6 +320,11 @@ def test_privileged_state_reads_lane_lead_limit_and_command_from_the_map(tmp_pat
     assert vqa(state, "lane")[1] == "Lane 1 of 2, counted from the left."
     assert vqa(state, "speed_limit")[1] == "The speed limit is 50 km/h."
     assert isinstance(env, Privileged) and not hasattr(env, "expert_action")  # no CARLA expert built in
+    # A lead past a road boundary (road 1 -> 2 at x = 30) is still the lead, as on highway-env's lanes.
+    env.map.road_split = 30.0
+    assert env.privileged_state().lead_gap == pytest.approx(state.lead_gap)
+    env.map.road_split = 61.0  # the lead's road is the ego's own again, the next car is past 100 m
+    assert env.privileged_state().lead_gap == pytest.approx(state.lead_gap)
 
 
 def test_lb20_weather_keys_change_the_servers_weather_along_the_route(tmp_path):

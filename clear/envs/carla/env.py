@@ -63,6 +63,7 @@ log = logging.getLogger(__name__)
 
 SENSOR_WAIT_S = 10.0  # longest wait for the camera frame of a tick [s]
 LEAD_HALF_WIDTH = 1.8  # a vehicle ahead within this lateral distance [m] is the lead for the TTC factor
+LEAD_LOOKAHEAD_M, LEAD_LOOKAHEAD_STEP_M = 100.0, 5.0  # the privileged lead: this far along the lane ahead
 
 
 @dataclass
@@ -511,17 +512,28 @@ class CarlaDriveEnv(gym.Env):
             count += 1
         return count
 
+    def _lanes_ahead(self, lane: Any) -> set[tuple[int, int]]:
+        """(road, lane) ids of the ego's lane and its continuations up to LEAD_LOOKAHEAD_M ahead (every branch
+        at a junction), so a lead just past a road boundary is still in the ego's lane, as on highway-env."""
+        found = {(lane.road_id, lane.lane_id)}
+        frontier = [lane]
+        for _ in range(int(LEAD_LOOKAHEAD_M / LEAD_LOOKAHEAD_STEP_M)):
+            frontier = [ahead for w in frontier for ahead in (w.next(LEAD_LOOKAHEAD_STEP_M) or [])][:8]
+            found |= {(w.road_id, w.lane_id) for w in frontier}
+        return found
+
     def _lead_gap(self, lane: Any, position: np.ndarray, heading: float) -> float | None:
         """Bumper-to-bumper distance to the nearest vehicle ahead in the ego's lane, None if there is none."""
         best: float | None = None
         ego_half = float(self.ego.bounding_box.extent.x)
+        lanes = self._lanes_ahead(lane)
         for other in self._others():
             location = other.get_transform().location
             relative = world_to_ego(np.array([[location.x, location.y]]), position, math.degrees(heading))[0]
-            if relative[0] <= 0:
+            if not 0 < relative[0] <= LEAD_LOOKAHEAD_M:
                 continue
             their = self.map.get_waypoint(location, project_to_road=True, lane_type=self.carla.LaneType.Driving)
-            if their is None or (their.road_id, their.lane_id) != (lane.road_id, lane.lane_id):
+            if their is None or (their.road_id, their.lane_id) not in lanes:
                 continue
             gap = float(relative[0]) - ego_half - float(other.bounding_box.extent.x)
             best = gap if best is None else min(best, gap)
