@@ -26,10 +26,11 @@ ppo:
   gamma: 0.999          # at 0.99, 5 Hz, putting off a crash one step pays more than a step's progress on long routes
   gae_lambda: 0.95
   lr: 1.0e-3
-  # Constant, decided on the validation stream's long routes (validation.family=longest6, 6 routes x 3
-  # seeds, 20,480 samples, results/rl_diagnosis.md "Long-route validation"): val DS 18.3 against 11.6
-  # annealed linearly (linear - constant -6.7, 95 % CI [-19.3, 5.3]), IL 2.7. The mixed mini-suite (routes
-  # 0-9, 8 of them short) had preferred linear (55.9 vs 49.1) and did not predict longest6.
+  # Constant: on the validation stream's long routes (validation.family=longest6, 6 routes, 20,480 samples,
+  # results/rl_diagnosis.md "Long-route validation") val DS 18.3 at seeds 0-2 against 11.6 annealed linearly
+  # (linear - constant -6.7, 95 % CI [-19.3, 5.3]), IL 2.7; but seeds 3-5 at constant gave 8.3, so over 6
+  # seeds constant is 13.3 and the two schedules are within seed noise. Kept as the paper-neutral choice; the
+  # mixed mini-suite (routes 0-9, 8 short) had preferred linear and did not predict longest6.
   lr_schedule: constant
   ent_coef: 0.0         # 0.01 held alpha + beta near 10: 0.6 m lateral noise, 80 % of training episodes off-road
 policy:
