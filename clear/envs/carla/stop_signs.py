@@ -13,6 +13,7 @@ influence having entered but never stopped is one ``stop_sign`` infraction (LB2.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 from clear.envs.carla.red_lights import rotate
@@ -28,26 +29,36 @@ def inside_box(point: tuple[float, float], centre: tuple[float, float], extent: 
     return abs(point[0] - centre[0]) < extent.x and abs(point[1] - centre[1]) < extent.y
 
 
+@dataclass(frozen=True)
+class StopSign:
+    """One stop sign, read once (signs do not move): where it stands and its trigger volume in the world."""
+
+    actor: Any
+    location: tuple[float, float]  # the sign's own location: the ego "entered" its area around here
+    centre: tuple[float, float]  # its trigger volume's centre: the sign "affects" the ego around here
+    extent: Any  # the trigger volume's half sizes (x, y)
+
+    @classmethod
+    def of(cls, actor: Any) -> StopSign:
+        base = actor.get_transform()
+        volume = actor.trigger_volume
+        dx, dy = rotate(volume.location.x, volume.location.y, base.rotation.yaw)
+        where = (base.location.x, base.location.y)
+        return cls(actor, where, (where[0] + dx, where[1] + dy), volume.extent)
+
+
 class StopSignCriterion:
     """Counts the ego's stop-sign runs, one tick at a time (``update``)."""
 
     def __init__(self, world: Any, world_map: Any):
         self.map = world_map
-        self.signs = list(world.get_actors().filter("*traffic.stop*"))
-        self.target: Any = None
+        self.signs = [StopSign.of(actor) for actor in world.get_actors().filter("*traffic.stop*")]
+        self.target: StopSign | None = None
         self.stopped = False
         self.entered = False
 
-    def _trigger_centre(self, sign: Any) -> tuple[float, float]:
-        base = sign.get_transform()
-        dx, dy = rotate(sign.trigger_volume.location.x, sign.trigger_volume.location.y, base.rotation.yaw)
-        return base.location.x + dx, base.location.y + dy
-
-    def _affects(self, ego_xy: tuple[float, float], ego_location: Any, sign: Any) -> bool:
-        sign_location = sign.get_transform().location
-        if math.hypot(sign_location.x - ego_xy[0], sign_location.y - ego_xy[1]) > PROXIMITY:
-            return False
-        centre = self._trigger_centre(sign)
+    def _lane_points(self, ego_xy: tuple[float, float], ego_location: Any) -> list[tuple[float, float]]:
+        """The ego's location and the LOOKAHEAD_STEPS lane waypoints ahead of it: where a sign is tested."""
         points = [ego_xy]
         waypoint = self.map.get_waypoint(ego_location)
         for _ in range(LOOKAHEAD_STEPS):
@@ -56,7 +67,15 @@ class StopSignCriterion:
                 break
             waypoint = ahead[0]
             points.append((waypoint.transform.location.x, waypoint.transform.location.y))
-        return any(inside_box(p, centre, sign.trigger_volume.extent) for p in points)
+        return points
+
+    def _affecting(self, signs: list[StopSign], ego_xy: tuple[float, float], ego_location: Any) -> StopSign | None:
+        """The first of ``signs`` that affects the ego (the lane points are walked once, for all of them)."""
+        near = [s for s in signs if math.hypot(s.location[0] - ego_xy[0], s.location[1] - ego_xy[1]) <= PROXIMITY]
+        if not near:
+            return None
+        points = self._lane_points(ego_xy, ego_location)
+        return next((s for s in near if any(inside_box(p, s.centre, s.extent) for p in points)), None)
 
     def update(self, ego: Any) -> bool:
         """True if the ego ran a stop sign this tick."""
@@ -71,15 +90,14 @@ class StopSignCriterion:
                 return False
             heading, lane_way = rotate(1.0, 0.0, transform.rotation.yaw), rotate(1.0, 0.0, lane.transform.rotation.yaw)
             if heading[0] * lane_way[0] + heading[1] * lane_way[1] > 0:  # signs of the other way do not apply
-                self.target = next((s for s in self.signs if self._affects(xy, location, s)), None)
+                self.target = self._affecting(self.signs, xy, location)
             return False
         velocity = ego.get_velocity()
         if math.sqrt(velocity.x**2 + velocity.y**2 + velocity.z**2) < SPEED_THRESHOLD:
             self.stopped = True
-        sign_location = self.target.get_transform().location
-        if inside_box(xy, (sign_location.x, sign_location.y), self.target.trigger_volume.extent):
+        if inside_box(xy, self.target.location, self.target.extent):
             self.entered = True
-        if self._affects(xy, location, self.target):
+        if self._affecting([self.target], xy, location) is not None:
             return False
         ran = self.entered and not self.stopped
         self.target, self.stopped, self.entered = None, False, False
