@@ -19,28 +19,14 @@ from highway_env.road.road import LaneIndex
 from highway_env.vehicle.kinematics import Vehicle
 
 from clear.envs.controller import WaypointController, world_to_ego
-from clear.envs.scenarios import idm_stop_acceleration
+from clear.envs.idm import A_MAX, B_COMFORT, B_MAX, idm_acceleration, idm_stop_acceleration
 
-A_MAX = 2.5  # comfortable acceleration [m/s^2]
-B_COMFORT = 3.0  # comfortable deceleration [m/s^2]
-B_MAX = 8.0  # emergency braking [m/s^2]
-TIME_GAP = 1.3  # IDM desired time headway [s]
-JAM_GAP = 4.0  # IDM jam distance (bumper to bumper) [m]
 CORRIDOR_HALF_WIDTH = 2.6  # a vehicle this close laterally to the planned path is "in the way" [m]
 
 
 def _smoothstep(u: float) -> float:
     u = min(max(u, 0.0), 1.0)
     return u * u * (3.0 - 2.0 * u)
-
-
-def idm_acceleration(speed: float, desired_speed: float, gap: float | None, lead_speed: float) -> float:
-    free = 1.0 - (speed / max(desired_speed, 0.1)) ** 4
-    if gap is None:
-        return A_MAX * free
-    dv = speed - lead_speed
-    desired_gap = JAM_GAP + max(0.0, speed * TIME_GAP + speed * dv / (2 * math.sqrt(A_MAX * B_COMFORT)))
-    return A_MAX * (free - (desired_gap / max(gap, 0.1)) ** 2)
 
 
 class PrivilegedExpert:

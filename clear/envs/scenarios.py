@@ -16,16 +16,9 @@ from highway_env.road.road import LaneIndex, Road
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from clear.envs.idm import idm_stop_acceleration
 from clear.envs.roads import LANE_WIDTH, RouteGeometry
 from clear.envs.routes import RAMP_LENGTH, ScenarioEvent
-
-
-def idm_stop_acceleration(
-    speed: float, distance: float, a_max: float = 3.0, b: float = 5.0, time_gap: float = 1.0, jam: float = 2.0
-) -> float:
-    """IDM acceleration towards a standing obstacle ``distance`` metres ahead (a stop line, a lane end)."""
-    desired = jam + speed * time_gap + speed * speed / (2 * np.sqrt(a_max * b))
-    return float(-a_max * (desired / max(distance, 0.1)) ** 2)
 
 
 class NonReversing(Vehicle):
