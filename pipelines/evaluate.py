@@ -288,15 +288,10 @@ class EvaluateConfig:
 
 
 def check_backend_rows(config: EvaluateConfig) -> None:
-    """What a non-highway backend cannot do here, refused before any work: the privileged expert row and
-    the video (both read highway-env's state), suites without a route file."""
+    """What a non-highway backend cannot do here, refused before any work: the video (it replays
+    highway-env's state), suites without a route file. The expert row drives the backend's own expert
+    (CARLA: ``clear.envs.route_expert``)."""
     backend = config.env.backend
-    for label, source in config.policies.items():
-        if source == EXPERT:
-            raise ConfigError(
-                f"config key 'policies.{label}': the privileged expert exists on the highway backend only, not "
-                f"env.backend {backend!r}; drop the row with policies.{label}=null"
-            )
     if config.video.routes:
         raise ConfigError(
             f"config key 'video.routes': the qualitative video replays highway-env episodes; with env.backend "

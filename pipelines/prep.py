@@ -1,5 +1,9 @@
 """Stage ``prep``: the privileged expert drives training routes; samples become Parquet shards.
 
+The expert is the env's own (``expert_action()``): highway-env's ``clear.envs.expert``, CARLA's route
+expert ``clear.envs.route_expert`` (with ``env.backend=carla``: routes 0 .. ``num_routes`` - 1 of the
+route file ``env.carla.route_files.<env.suite>``; not yet run against a CARLA server).
+
 Each sample holds the camera image, speed, navigation, prompt, the future path / speed waypoint labels
 and language targets (the expert's commentary, a templated VQA pair). Routes are driven in parallel by
 Ray tasks placed with the simulator resource tag; each task writes its own shard atomically and returns
@@ -28,7 +32,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -52,7 +56,7 @@ from clear.data.shards import (
     write_manifest,
     write_shard,
 )
-from clear.envs import DriveEnv, DriveEnvConfig, make_env_config
+from clear.envs import DriveEnv, DriveEnvConfig, make_env, make_env_config, route_count
 from clear.envs.controller import world_to_ego
 from clear.envs.labels import LabelConfig, clean_label_steps, episode_labels
 from clear.envs.language import commentary, random_vqa
@@ -61,6 +65,9 @@ from clear.platform.job_paths import check_stage_paths
 from clear.platform.shared_storage import check_shared_storage
 from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
 from clear.platform.tracking import Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
+
+if TYPE_CHECKING:  # annotations only: importing it needs nothing of CARLA, but keep prep's imports light
+    from clear.envs.carla.env import CarlaDriveEnv
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "prep.yaml"
 OPEN_LOOP_HORIZONS_S = (1.0, 2.0, 3.0)  # L2 and collision are reported at these horizons
@@ -112,11 +119,13 @@ class PrepConfig:
                 raise ConfigError(f"config key '{key}': must be >= 1")
         with config_section("env"):
             self.env = make_env_config(self.env)
-        if self.env.backend != "highway":
-            raise ConfigError(
-                f"config key 'env.backend': prep labels its routes with the privileged expert, which exists on the "
-                f"highway backend only, not {self.env.backend!r} (a CARLA expert such as PDM-Lite is not built in)"
-            )
+        if self.env.backend != "highway":  # a route file holds a fixed number of routes
+            available = route_count(self.env, self.env.suite)
+            if self.num_routes > available:
+                raise ConfigError(
+                    f"config key 'num_routes': {self.num_routes} routes asked, env.carla.route_files."
+                    f"{self.env.suite} has {available}"
+                )
         validate_section("labels", self.labels)
         n_val = _num_val_routes(self)
         if n_val >= self.num_routes:
@@ -152,11 +161,11 @@ def split_routes(config: PrepConfig) -> dict[str, list[int]]:
     return {"train": sorted(ids[n_val:]), "val": sorted(ids[:n_val])}
 
 
-def _failures(env: DriveEnv) -> int:
+def _failures(env: DriveEnv | CarlaDriveEnv) -> int:
     return sum(env.metrics.infractions[name] for name in FAILURE_INFRACTIONS)
 
 
-def drive_route(env: DriveEnv, route_id: int, config: PrepConfig) -> tuple[list[dict], dict]:
+def drive_route(env: DriveEnv | CarlaDriveEnv, route_id: int, config: PrepConfig) -> tuple[list[dict], dict]:
     """One expert episode on ``route_id``: (its clean samples with labels attached, the episode's record).
 
     The record says how the episode ended and how many samples were dropped because their label horizon
@@ -233,17 +242,9 @@ class VehicleTracks:
     def __init__(self, max_vehicles: int = MAX_LOGGED_VEHICLES, radius: float = 50.0):
         self.steps: list[dict[int, np.ndarray]] = []
         self.max_vehicles, self.radius = max_vehicles, radius
-        self._next_id = 0
-
-    def _id(self, vehicle) -> int:
-        # Stable ids tagged on the vehicle: Python's id() is reused once traffic is recycled.
-        if not hasattr(vehicle, "_clear_track_id"):
-            vehicle._clear_track_id = self._next_id
-            self._next_id += 1
-        return vehicle._clear_track_id
 
     def record(self, env) -> None:
-        self.steps.append({self._id(v): v.position.copy() for v in env.road.vehicles if v is not env.ego})
+        self.steps.append(env.other_vehicle_positions())
 
     def future_positions(self, step: int, horizons: list[int], position: np.ndarray, heading: float) -> np.ndarray:
         """(V, H, 2) ego-frame positions at step + h of the vehicles near the ego at ``step``."""
@@ -262,12 +263,15 @@ class VehicleTracks:
 @ray.remote
 def drive_shard(config: PrepConfig, route_ids: list[int], split: str, shard_path: str) -> dict:
     """A Ray task on a simulator node: drive routes, write one shard, return its manifest entry."""
-    env = DriveEnv(config.env)
+    env = make_env(config.env)  # CARLA: claims a free server of this node (env.carla.servers_per_host)
     rows, episodes = [], []
-    for route_id in route_ids:
-        route_rows, record = drive_route(env, route_id, config)
-        rows.extend(route_rows)
-        episodes.append(record)
+    try:
+        for route_id in route_ids:
+            route_rows, record = drive_route(env, route_id, config)
+            rows.extend(route_rows)
+            episodes.append(record)
+    finally:
+        env.close()
     entry = write_shard(rows, shard_path)
     entry["route_ids"] = sorted(route_ids)  # also the routes whose samples were all dropped
     entry["split"] = split

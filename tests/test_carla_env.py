@@ -285,26 +285,21 @@ def test_stages_refuse_what_only_the_highway_backend_has(tmp_path):
     from pipelines import evaluate, prep
 
     routes = tmp_path / "routes.xml"
-    routes.write_text(ROUTES)
+    routes.write_text(ROUTES)  # two routes
     carla = ["env.backend=carla", f"env.carla.route_files.longest6={routes}", f"env.carla.route_files.train={routes}"]
-    with pytest.raises(ConfigError, match="'env.backend'.*privileged expert"):
+    with pytest.raises(ConfigError, match="'num_routes': 16 routes asked, env.carla.route_files.train has 2"):
         load_config(prep.PrepConfig, prep.DEFAULT_CONFIG, carla)
-    with pytest.raises(ConfigError, match="'policies.expert'.*highway backend only"):
-        load_config(evaluate.EvaluateConfig, evaluate.DEFAULT_CONFIG, [*carla, "suites=[longest6]"])
+    assert load_config(prep.PrepConfig, prep.DEFAULT_CONFIG, [*carla, "num_routes=2"]).env.backend == "carla"
     with pytest.raises(ConfigError, match="'video.routes'"):
-        load_config(
-            evaluate.EvaluateConfig, evaluate.DEFAULT_CONFIG, [*carla, "suites=[longest6]", "policies.expert=null"]
-        )
+        load_config(evaluate.EvaluateConfig, evaluate.DEFAULT_CONFIG, [*carla, "suites=[longest6]"])
     with pytest.raises(ConfigError, match="'env.carla.route_files'.*'bench2drive'"):
-        load_config(
-            evaluate.EvaluateConfig, evaluate.DEFAULT_CONFIG, [*carla, "policies.expert=null", "video.routes=[]"]
-        )
+        load_config(evaluate.EvaluateConfig, evaluate.DEFAULT_CONFIG, [*carla, "video.routes=[]"])
     ok = load_config(
         evaluate.EvaluateConfig,
         evaluate.DEFAULT_CONFIG,
-        [*carla, "suites=[longest6]", "policies.expert=null", "video.routes=[]", "route_limit=1"],
+        [*carla, "suites=[longest6]", "video.routes=[]", "route_limit=1"],
     )
-    assert ok.route_ids("longest6") == [0]
+    assert ok.route_ids("longest6") == [0] and ok.policies["expert"] == "expert"  # the CARLA route expert's row
 
 
 def test_privileged_state_reads_lane_lead_limit_and_command_from_the_map(tmp_path):
@@ -319,7 +314,7 @@ def test_privileged_state_reads_lane_lead_limit_and_command_from_the_map(tmp_pat
     assert state.speed_limit == pytest.approx(50.0 / 3.6) and state.command == 0
     assert vqa(state, "lane")[1] == "Lane 1 of 2, counted from the left."
     assert vqa(state, "speed_limit")[1] == "The speed limit is 50 km/h."
-    assert isinstance(env, Privileged) and not hasattr(env, "expert_action")  # no CARLA expert built in
+    assert isinstance(env, Privileged)
     # A lead past a road boundary (road 1 -> 2 at x = 30) is still the lead, as on highway-env's lanes.
     env.map.road_split = 30.0
     assert env.privileged_state().lead_gap == pytest.approx(state.lead_gap)

@@ -209,11 +209,10 @@ class DriveEnv(gym.Env):
             raise ValueError(f"render_mode {render_mode!r} not supported (only 'rgb_array')")
         self.render_mode = render_mode
         cfg = self.config
-        if cfg.backend != "highway":  # the expert, labels and BEV camera read highway-env's state
+        if cfg.backend != "highway":  # its world, expert and BEV camera are highway-env's
             raise ConfigError(
                 f"config key 'backend': DriveEnv is the highway backend, got {cfg.backend!r}; CARLA envs are "
-                "built by clear.envs.make_env / DriveEnvFactory, and the privileged expert (prep's labels, the "
-                "evaluate stage's expert row) exists on highway only"
+                "built by clear.envs.make_env / DriveEnvFactory"
             )
         self.metadata = {**self.metadata, "render_fps": cfg.policy_frequency}
         self.frames_per_step = cfg.simulation_frequency // cfg.policy_frequency
@@ -270,6 +269,7 @@ class DriveEnv(gym.Env):
         self._last_progress_gain_time = 0.0
         self.trajectory: list[tuple[float, float, float, float, float]] = []  # (t, x, y, heading, speed)
         self.step_frames: list[int] = []  # trajectory index at each policy step
+        self._next_track_id = 0  # other_vehicle_positions' ids, from 0 each episode
         self._record_pose()
         self.step_frames.append(0)
         self.last_command: np.ndarray | None = None
@@ -440,6 +440,19 @@ class DriveEnv(gym.Env):
         if closing <= 0.1:
             return float("inf")
         return max(gap, 0.0) / closing
+
+    def other_vehicle_positions(self) -> dict[int, np.ndarray]:
+        """World (x, y) of every other vehicle, by an id stable over the episode (prep's open-loop collision
+        labels). Ids are tagged on the vehicles: Python's id() is reused once traffic is recycled."""
+        positions = {}
+        for vehicle in self.road.vehicles:
+            if vehicle is self.ego:
+                continue
+            if not hasattr(vehicle, "_clear_track_id"):
+                vehicle._clear_track_id = self._next_track_id
+                self._next_track_id += 1
+            positions[vehicle._clear_track_id] = vehicle.position.copy()
+        return positions
 
     def _record_pose(self) -> None:
         e = self.ego

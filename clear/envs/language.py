@@ -21,6 +21,10 @@ COMMENTARY = {
     "exit lane": "Moving right to reach the exit.",
     "wait for gap": "Waiting for a gap before changing lanes.",
     "give way": "Yielding to the crossing traffic before entering the intersection.",
+    # the CARLA route expert's (clear.envs.route_expert)
+    "red light": "Stopping at the red light.",
+    "amber light": "Stopping because the light is turning red.",
+    "stop sign": "Stopping at the stop sign.",
 }
 VQA_KINDS = ("lead_distance", "lane", "speed_limit", "command")
 

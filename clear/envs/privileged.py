@@ -7,10 +7,11 @@ is the same code on both. Each env provides ``privileged_state()``; ``DriveEnv``
 ``CarlaDriveEnv`` do.
 
 The expert driver is the other privileged consumer. It is a driving policy, not a record, and what it
-needs (the lane graph, every vehicle's intention) is backend-specific, so it is reached through the env:
-``expert_action()`` and ``expert_reason``, where the env has them. ``DriveEnv`` has one
-(``clear.envs.expert.PrivilegedExpert``); ``CarlaDriveEnv`` has none (a CARLA expert such as PDM-Lite
-is not built in), and the simulator host reports that by name (``MissingExpertError``).
+needs (the lane graph, every vehicle's intention, the lights) is backend-specific, so it is reached
+through the env: ``expert_action()`` and ``expert_reason``. ``DriveEnv`` (highway-env) drives by
+``clear.envs.expert.PrivilegedExpert``; ``CarlaDriveEnv`` by the route expert
+(``clear.envs.route_expert``, its rules backend-neutral, its inputs from ``CarlaDriveEnv.route_view()``).
+An env without one is reported by name by the simulator host (``MissingExpertError``).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ class PrivilegedState:
 
 @runtime_checkable
 class Privileged(Protocol):
-    """An env that exposes its ground truth for IL targets (both backends). An env with an expert driver
-    also has ``expert_action()`` and ``expert_reason`` (highway-env only; see the module docstring)."""
+    """An env that exposes its ground truth for IL targets (both backends). Both backends' envs also have
+    an expert driver: ``expert_action()`` and ``expert_reason`` (see the module docstring)."""
 
     def privileged_state(self) -> PrivilegedState: ...

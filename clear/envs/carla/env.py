@@ -21,6 +21,10 @@ deviation (farther than ``route_deviation_distance`` from the route, LB's ``InRo
 rule (``red_lights.RedLightCriterion``): a penalty under ``leaderboard``, the episode's end (with -P) under
 ``train``; stop signs likewise by scenario_runner's ``RunningStopTest`` rule (``stop_signs``).
 
+The expert (prep's labels, evaluate's expert row): ``expert_action()`` drives by the route expert
+(``clear.envs.route_expert``) on ``route_view()``: the dense route ahead, the lead in the ego's lane, the
+next red or amber light's stop line and the next stop sign not yet stopped at.
+
 Not verified here (no CARLA server on the development machine): everything that talks to a server. The
 tests drive this env against a fake ``carla`` module that implements the calls it makes.
 """
@@ -58,12 +62,16 @@ from clear.envs.metrics import comfort_violations
 from clear.envs.privileged import PrivilegedState
 from clear.envs.protocol import route_end
 from clear.envs.reward import progress_term, soft_penalties, step_reward
+from clear.envs.route_expert import RouteView, must_stop_for_amber, plan
 
 log = logging.getLogger(__name__)
 
 SENSOR_WAIT_S = 10.0  # longest wait for the camera frame of a tick [s]
 LEAD_HALF_WIDTH = 1.8  # a vehicle ahead within this lateral distance [m] is the lead for the TTC factor
 LEAD_LOOKAHEAD_M, LEAD_LOOKAHEAD_STEP_M = 100.0, 5.0  # the privileged lead: this far along the lane ahead
+EXPERT_PATH_M = 40.0  # the route expert sees the route this far ahead (past the last anchor, 20 m)
+EXPERT_STOP_LOOKAHEAD_M = 60.0  # stop lines up to this far along the route ahead are the expert's
+STOP_LINE_ON_ROUTE_M = 2.5  # a stop line's centre this close to the route is on it
 
 
 @dataclass
@@ -218,7 +226,13 @@ class CarlaDriveEnv(gym.Env):
         self.controller.reset()
         self.last_command: np.ndarray | None = None
         self.done = False
+        self._expert_controller = WaypointController(self.config.controller)  # the control arm's expert
+        self._expert_reason = "follow"
+        self._obeyed_stop_signs: set[int] = set()  # signs the ego has stopped at this episode
         frame = self.connection.tick()  # sensors deliver from the first tick on
+        self.trajectory: list[tuple[float, float, float, float, float]] = []  # (t, x, y, heading, speed) per tick
+        self.step_frames: list[int] = [0]  # trajectory index at each policy step (prep's labels)
+        self._record_pose()
         self._image = self._camera_image(frame)
         self._drain_events()  # contacts while spawning are not the policy's
         return self._observation(), self._info()
@@ -309,6 +323,7 @@ class CarlaDriveEnv(gym.Env):
             self.ego.apply_control(self.carla.VehicleControl(throttle=throttle, steer=carla_steer, brake=brake))
             frame = self.connection.tick()
             self.time += self.tick_dt
+            self._record_pose()
             location = self._location()
             self.infractions.tick(self.time, location)
             collided |= self._count_collisions(location)
@@ -318,6 +333,7 @@ class CarlaDriveEnv(gym.Env):
                     broke_rule = name
             if (collided or broke_rule) and cfg.protocol == "train":
                 break
+        self.step_frames.append(len(self.trajectory) - 1)
         self._image = self._camera_image(frame)
         return self._transition(start, collided, broke_rule)
 
@@ -421,6 +437,18 @@ class CarlaDriveEnv(gym.Env):
         speed = math.sqrt(velocity.x**2 + velocity.y**2 + velocity.z**2)
         return position, math.radians(transform.rotation.yaw), speed
 
+    def _record_pose(self) -> None:
+        position, heading, speed = self._pose()
+        self.trajectory.append((self.time, float(position[0]), float(position[1]), heading, speed))
+
+    def other_vehicle_positions(self) -> dict[int, np.ndarray]:
+        """World (x, y) of every other vehicle, by actor id (prep's open-loop collision labels)."""
+        positions = {}
+        for other in self._others():
+            location = other.get_transform().location
+            positions[int(other.id)] = np.array([location.x, location.y], dtype=float)
+        return positions
+
     def _location(self) -> np.ndarray:
         location = self.ego.get_transform().location
         return np.array([location.x, location.y, location.z], dtype=float)
@@ -522,9 +550,9 @@ class CarlaDriveEnv(gym.Env):
             found |= {(w.road_id, w.lane_id) for w in frontier}
         return found
 
-    def _lead_gap(self, lane: Any, position: np.ndarray, heading: float) -> float | None:
-        """Bumper-to-bumper distance to the nearest vehicle ahead in the ego's lane, None if there is none."""
-        best: float | None = None
+    def _lead(self, lane: Any, position: np.ndarray, heading: float) -> tuple[float, Any] | None:
+        """(bumper-to-bumper gap, actor) of the nearest vehicle ahead in the ego's lane, None if there is none."""
+        best: tuple[float, Any] | None = None
         ego_half = float(self.ego.bounding_box.extent.x)
         lanes = self._lanes_ahead(lane)
         for other in self._others():
@@ -536,8 +564,98 @@ class CarlaDriveEnv(gym.Env):
             if their is None or (their.road_id, their.lane_id) not in lanes:
                 continue
             gap = float(relative[0]) - ego_half - float(other.bounding_box.extent.x)
-            best = gap if best is None else min(best, gap)
+            if best is None or gap < best[0]:
+                best = (gap, other)
         return best
+
+    def _lead_gap(self, lane: Any, position: np.ndarray, heading: float) -> float | None:
+        lead = self._lead(lane, position, heading)
+        return None if lead is None else lead[0]
+
+    # -- the route expert (clear.envs.route_expert) ------------------------------------------------------
+    def route_view(self) -> RouteView:
+        """The route expert's inputs, from the dense route, the map, the actors and the lights."""
+        if self.route is None:
+            raise RuntimeError("call reset() before route_view()")
+        position, heading, speed = self._pose()
+        first = self.dense.index_at(self.progress)
+        last = self.dense.index_at(self.progress + EXPERT_PATH_M) + 2
+        path = world_to_ego(self.dense.points[first:last], position, math.degrees(heading))
+        lane = self.map.get_waypoint(
+            self._carla_location(), project_to_road=True, lane_type=self.carla.LaneType.Driving
+        )
+        lead = self._lead(lane, position, heading) if lane is not None else None
+        lead_speed = 0.0
+        if lead is not None:
+            velocity = lead[1].get_velocity()
+            lead_speed = max(0.0, velocity.x * math.cos(heading) + velocity.y * math.sin(heading))
+        stop_distance, stop_reason = self._stop_ahead(speed)
+        return RouteView(
+            path=path,
+            speed=speed,
+            speed_limit=float(self.ego.get_speed_limit()) / 3.6,
+            lead_gap=None if lead is None else lead[0],
+            lead_speed=lead_speed,
+            stop_distance=stop_distance,
+            stop_reason=stop_reason,
+        )
+
+    def _along_route(self, point: tuple[float, float]) -> float | None:
+        """Metres along the route from the ego's front bumper to ``point``, None if it is not on the route
+        within EXPERT_STOP_LOOKAHEAD_M ahead."""
+        s, distance = self.dense.project(np.asarray(point, dtype=float), self.progress, EXPERT_STOP_LOOKAHEAD_M / 2)
+        if distance > STOP_LINE_ON_ROUTE_M or s > self.progress + EXPERT_STOP_LOOKAHEAD_M:
+            return None
+        return s - self.progress - float(self.ego.bounding_box.extent.x)
+
+    def _stop_ahead(self, speed: float) -> tuple[float | None, str]:
+        """(distance, reason) to the nearest stop line the ego must stop at (see ``clear.envs.route_expert``)."""
+        stops: list[tuple[float, str]] = []
+        lights = self.carla.TrafficLightState
+        route_lanes = self.dense.lanes_near(self.progress, EXPERT_STOP_LOOKAHEAD_M)
+        for entry in self.red_lights.lights:
+            state = entry.light.state
+            if state not in (lights.Red, lights.Yellow):
+                continue
+            for line in entry.stops:
+                if (line.road_id, line.lane_id) not in route_lanes:
+                    continue
+                centre = ((line.left[0] + line.right[0]) / 2, (line.left[1] + line.right[1]) / 2)
+                distance = self._along_route(centre)
+                if distance is None or distance < -1.0:  # passed: stopping now would block the junction
+                    continue
+                if state == lights.Red or must_stop_for_amber(distance, speed):
+                    stops.append((distance, "red light" if state == lights.Red else "amber light"))
+        signs = self.stop_signs
+        if signs.target is not None and signs.stopped:
+            self._obeyed_stop_signs.add(int(signs.target.actor.id))
+        for sign in signs.signs:
+            if int(sign.actor.id) in self._obeyed_stop_signs:
+                continue
+            to_sign = self._along_route(sign.centre)
+            if to_sign is not None and to_sign - float(sign.extent.x) > -1.0:  # to its trigger volume's near edge
+                stops.append((to_sign - float(sign.extent.x), "stop sign"))
+        if not stops:
+            return None, ""
+        return min(stops)
+
+    def expert_action(self) -> np.ndarray:
+        """The route expert's action for the current state, in this env's action space."""
+        cfg = self.config
+        view = self.route_view()
+        lateral, v_cmd, self._expert_reason = plan(view, self.anchors_x, cfg.lateral_limit, cfg.controller.speed_kp)
+        v_cmd = float(np.clip(v_cmd, cfg.min_speed_command, cfg.max_speed_command))
+        if cfg.action_space == "waypoint":
+            return np.concatenate([lateral, [v_cmd]]).astype(np.float32)
+        position, heading, speed = self._pose()
+        self._expert_controller.set_command(self.anchors_x, lateral, v_cmd, position, heading)
+        steer, eta = self._expert_controller.control(position, heading, speed, self.step_dt)
+        return np.array([steer, eta], dtype=np.float32)
+
+    @property
+    def expert_reason(self) -> str:
+        """Why the expert chose its last action ("follow", "brake for lead", "red light", ...): IL commentary."""
+        return self._expert_reason
 
     # -- observation / info ------------------------------------------------------------------------------
     def target_points(self, position: np.ndarray, heading: float) -> np.ndarray:
