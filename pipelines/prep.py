@@ -74,7 +74,16 @@ OPEN_LOOP_HORIZONS_S = (1.0, 2.0, 3.0)  # L2 and collision are reported at these
 MAX_LOGGED_VEHICLES = 8
 # Infractions that mean the expert's own driving failed: samples whose labels reach one are dropped.
 # Blocked and timeout are not among them: a waiting or slow expert is real (stopped / slow) driving.
-FAILURE_INFRACTIONS = ("collision_vehicle", "collision_layout", "route_deviation")
+# A sample whose label horizon reaches one of these is dropped. The traffic rules (CARLA's red lights and
+# stop signs, and pedestrians) count on the backends that have them; highway-env's episodes never do.
+FAILURE_INFRACTIONS = (
+    "collision_vehicle",
+    "collision_layout",
+    "route_deviation",
+    "collision_pedestrian",
+    "red_light",
+    "stop_sign",
+)
 # Part of the dataset's identity: bump it when what prep writes for the same config changes, so an
 # older dataset is not reused as if current (2: stopped-ego labels, failed expert frames dropped).
 DATA_VERSION = 2
@@ -162,7 +171,7 @@ def split_routes(config: PrepConfig) -> dict[str, list[int]]:
 
 
 def _failures(env: DriveEnv | CarlaDriveEnv) -> int:
-    return sum(env.metrics.infractions[name] for name in FAILURE_INFRACTIONS)
+    return sum(env.metrics.infractions.get(name, 0) for name in FAILURE_INFRACTIONS)
 
 
 def drive_route(env: DriveEnv | CarlaDriveEnv, route_id: int, config: PrepConfig) -> tuple[list[dict], dict]:

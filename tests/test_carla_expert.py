@@ -32,6 +32,30 @@ def drive_expert(env, limit=600, every_step=None):
     raise AssertionError("the episode did not end")
 
 
+def with_light(tmp_path, state: str, protocol: str = "leaderboard"):
+    """A fresh env whose route has a light at x = 90 guarding a junction at 100-110 (stop line x = 99.5)."""
+    server = fake_carla.FakeServer()
+    light = server.world.add_traffic_light(90.0, junction=(100.0, 110.0), state=state)
+    env, _ = make(tmp_path, server=server, protocol=protocol)
+    env.reset(seed=0, options={"route_id": 0})
+    return env, light
+
+
+def prep_drive(env, tmp_path):
+    """prep's episode on route 0 of ``env``'s route file: (rows, record, the prep config)."""
+    from clear.config import load_config
+    from pipelines import prep
+
+    routes = env.backend.route_files["longest6"]
+    config = load_config(
+        prep.PrepConfig,
+        prep.DEFAULT_CONFIG,
+        ["env.backend=carla", f"env.carla.route_files.train={routes}", "num_routes=2", f"runs_root={tmp_path}"],
+    )
+    rows, record = prep.drive_route(env, 0, config)
+    return rows, record, config
+
+
 def infractions(info) -> dict[str, int]:
     return {k: v for k, v in info["episode_metrics"]["infractions"].items() if v}
 
@@ -72,10 +96,7 @@ def test_the_expert_completes_a_clean_route_at_the_limit_in_both_action_spaces(t
 
 
 def test_the_expert_waits_at_a_red_light_and_goes_on_green(tmp_path):
-    server = fake_carla.FakeServer()
-    light = server.world.add_traffic_light(90.0, junction=(100.0, 110.0), state="Red")
-    env, _ = make(tmp_path, server=server, protocol="leaderboard")
-    env.reset(seed=0, options={"route_id": 0})
+    env, light = with_light(tmp_path, "Red")
     fronts = []
 
     def switch(step, env):
@@ -90,20 +111,14 @@ def test_the_expert_waits_at_a_red_light_and_goes_on_green(tmp_path):
 
 
 def test_an_amber_light_stops_the_expert_only_where_it_can_stop(tmp_path):
-    server = fake_carla.FakeServer()
-    server.world.add_traffic_light(90.0, junction=(100.0, 110.0), state="Yellow")
-    env, _ = make(tmp_path, server=server, protocol="leaderboard")
-    env.reset(seed=0, options={"route_id": 0})
+    env, _ = with_light(tmp_path, "Yellow")
     reasons = []
     for _ in range(100):  # the light stays amber: the expert halts before the line and waits
         env.step(env.expert_action())
         reasons.append(env.expert_reason)
     assert "amber light" in reasons and env._pose()[2] < 0.1
     assert env._pose()[0][0] + fake_carla.VEHICLE_HALF_LENGTH < 99.5 and not env.metrics.infractions["red_light"]
-    server = fake_carla.FakeServer()
-    light = server.world.add_traffic_light(90.0, junction=(100.0, 110.0), state="Green")
-    env, _ = make(tmp_path, server=server, protocol="leaderboard")
-    env.reset(seed=0, options={"route_id": 0})
+    env, light = with_light(tmp_path, "Green")
 
     def amber_when_close(step, env):
         if env.progress > 90.0:  # at ~14 m/s with 7 m to the line: too late to stop comfortably
@@ -111,18 +126,6 @@ def test_an_amber_light_stops_the_expert_only_where_it_can_stop(tmp_path):
 
     info, reasons, _ = drive_expert(env, every_step=amber_when_close)
     assert "amber light" not in reasons and info["episode_metrics"]["termination"] == "route_completed"
-
-
-def test_the_expert_stops_once_at_a_stop_sign_and_drives_on(tmp_path):
-    server = fake_carla.FakeServer()
-    server.world.add_stop_sign(60.0)
-    env, _ = make(tmp_path, server=server, protocol="leaderboard")
-    env.reset(seed=0, options={"route_id": 0})
-    speeds = []
-    info, reasons, _ = drive_expert(env, every_step=lambda step, env: speeds.append(env._pose()[2]))
-    assert info["episode_metrics"]["termination"] == "route_completed" and not infractions(info)
-    assert "stop sign" in reasons and reasons[-1] == "follow"
-    assert min(speeds[10:]) < 0.1  # it came to a standstill (the rule's 0.1 m/s) before going on
 
 
 def test_the_expert_keeps_its_distance_to_a_slower_lead(tmp_path):
@@ -148,7 +151,6 @@ def test_the_expert_steers_back_onto_the_route(tmp_path):
 
 
 def test_prep_labels_a_carla_route_driven_by_the_route_expert(tmp_path, monkeypatch):
-    from clear.config import load_config
     from pipelines import prep
 
     crawl = fake_carla.Actor.set_autopilot
@@ -160,13 +162,7 @@ def test_prep_labels_a_carla_route_driven_by_the_route_expert(tmp_path, monkeypa
     monkeypatch.setattr(fake_carla.Actor, "set_autopilot", slow_autopilot)
 
     env, _ = make(tmp_path, protocol="train", carla={"background_vehicles": 3})  # prep drives the train protocol
-    routes = env.backend.route_files["longest6"]
-    config = load_config(
-        prep.PrepConfig,
-        prep.DEFAULT_CONFIG,
-        ["env.backend=carla", f"env.carla.route_files.train={routes}", "num_routes=2", f"runs_root={tmp_path}"],
-    )
-    rows, record = prep.drive_route(env, 0, config)
+    rows, record, config = prep_drive(env, tmp_path)
     assert record["termination"] == "route_completed" and not record["failed"] and record["samples"] == len(rows)
     assert len(rows) == (record["steps"] + config.sample_every - 1) // config.sample_every
     first = rows[0]
@@ -182,3 +178,53 @@ def test_prep_labels_a_carla_route_driven_by_the_route_expert(tmp_path, monkeypa
         "Braking to keep a safe distance to the vehicle ahead.",
     }
     assert all(r["question"] and r["answer"] for r in rows)
+
+
+def test_the_expert_stops_once_at_each_stop_sign_and_overlapping_ones_never_block(tmp_path):
+    server = fake_carla.FakeServer()
+    server.world.add_stop_sign(40.0)
+    server.world.add_stop_sign(80.0)
+    env, _ = make(tmp_path, server=server, protocol="leaderboard")
+    env.reset(seed=0, options={"route_id": 0})
+    speeds = []
+    info, reasons, _ = drive_expert(env, every_step=lambda step, env: speeds.append(env._pose()[2]))
+    assert info["episode_metrics"]["termination"] == "route_completed" and not infractions(info)
+    assert "stop sign" in reasons and reasons[-1] == "follow"
+    # one standstill below the rule's 0.1 m/s per sign, then on
+    assert sum(1 for a, b in zip(speeds, speeds[1:], strict=False) if a >= 0.1 > b) == 2
+    # Overlapping areas: the rule targets one sign at a time, so the second is judged only once the ego
+    # has left the first's influence, inside the second's area. The expert must not wait for it while
+    # the first is still the target (it would stand there for good: blocked).
+    server = fake_carla.FakeServer()
+    server.world.add_stop_sign(60.0)
+    server.world.add_stop_sign(62.0)
+    env, _ = make(tmp_path, server=server, protocol="leaderboard")
+    env.reset(seed=0, options={"route_id": 0})
+    info, _, _ = drive_expert(env)
+    assert info["episode_metrics"]["termination"] == "route_completed"
+    assert info["episode_metrics"]["infractions"]["stop_sign"] <= 1  # the second needs a halt inside its area
+
+
+def test_a_red_light_too_close_to_stop_for_is_driven_through_not_braked_into(tmp_path):
+    env, light = with_light(tmp_path, "Green")
+    seen = []
+
+    def red_at_the_line(step, env):
+        front = env._pose()[0][0] + fake_carla.VEHICLE_HALF_LENGTH
+        if front > 95.0:  # 4.5 m to the line at ~14 m/s: full braking needs ~12 m
+            light.state = "Red"
+            seen.append(env.expert_reason)
+
+    info, _, _ = drive_expert(env, every_step=red_at_the_line)
+    assert seen and "red light" not in seen  # no emergency stop inside the junction
+    assert info["episode_metrics"]["infractions"]["red_light"] == 1  # the unavoidable run is counted
+
+
+def test_prep_drops_the_samples_whose_labels_run_a_red_light(tmp_path, monkeypatch):
+    server = fake_carla.FakeServer()
+    server.world.add_traffic_light(90.0, junction=(100.0, 110.0), state="Red")
+    env, _ = make(tmp_path, server=server, protocol="train")
+    monkeypatch.setattr(env, "expert_action", lambda: np.array([0.0, 0.0, 0.0, 0.0, 10.0], dtype=np.float32))
+    rows, record, _ = prep_drive(env, tmp_path)
+    assert record["failed"] and record["termination"] == "red_light"
+    assert record["samples_dropped"] > 0 and len(rows) == record["samples"]

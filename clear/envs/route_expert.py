@@ -10,12 +10,16 @@ ground truth (``CarlaDriveEnv.route_view``):
   changes the route needs). Where the route turns away before an anchor's distance (a junction turn),
   the anchor takes the lateral offset of the farthest route point still ahead, clipped to the action
   space's bound.
-* Longitudinal: IDM towards the posted limit behind the lead vehicle in the ego's lane, and towards a
-  standing obstacle at the next stop line it must stop at: a red light's, an amber light's it can still
-  stop before, a stop sign's until it has stopped there once.
+* Longitudinal: IDM towards the posted limit behind the lead vehicle in the ego's lane (on the route's
+  lanes), and towards a standing obstacle at the next stop line it must stop at: a red light's it can
+  still stop before (at full braking), an amber light's it can stop before at comfortable braking
+  (decided once per amber phase), and a stop sign's until it has stood still once before that sign.
 
 What it does not do (PDM-Lite does): yield to crossing traffic at junctions without lights, predict other
-vehicles' paths, react to pedestrians, check gaps before the planned lane changes. Its scores on a real
+vehicles' paths, react to pedestrians, check gaps before the planned lane changes. On a sharp junction
+turn the fixed-x anchors cut the corner only as far as the lateral bound allows (untested: the fake road
+is straight). Two stop signs with overlapping areas cost one infraction (the rule judges the second only
+once the ego is inside its area). Its scores on a real
 CARLA server are not measured (no server on the development machine).
 """
 
@@ -25,9 +29,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clear.envs.idm import A_MAX, B_COMFORT, B_MAX, idm_acceleration
+from clear.envs.idm import A_MAX, B_COMFORT, B_MAX, JAM_GAP, idm_acceleration
 
-STOP_MARGIN = 1.0  # stop this far before the line [m]: the front bumper must not reach it
+STOP_MARGIN = 1.0  # the front bumper halts this far before a stop line [m]
+RED_OVERSHOOT_M = 1.0  # a red light is still stopped for if full braking halts the front this far past it [m]
 
 
 @dataclass(frozen=True)
@@ -58,20 +63,37 @@ def anchors_on_path(path: np.ndarray, anchors_x: np.ndarray, lateral_limit: floa
 
 
 def longitudinal(view: RouteView) -> tuple[float, str]:
-    """(acceleration [m/s^2], reason): IDM behind the lead, capped by the stop line's IDM."""
+    """(acceleration [m/s^2], reason): IDM behind the lead, capped by IDM behind the stop line.
+
+    The stop line is a standing lead placed JAM_GAP beyond the halt point, so IDM (which settles JAM_GAP
+    behind its lead) halts the front bumper STOP_MARGIN before the line: the point ``must_stop_for_amber``
+    and ``must_stop_for_amber`` reason about.
+    """
     desired = max(view.speed_limit, 1.0)
     accel = idm_acceleration(view.speed, desired, view.lead_gap, view.lead_speed)
     reason = "brake for lead" if view.lead_gap is not None and accel < -1.0 else "follow"
-    if view.stop_distance is not None:  # the stop line as a standing lead
-        stop = idm_acceleration(view.speed, desired, max(view.stop_distance - STOP_MARGIN, 0.1), 0.0)
+    if view.stop_distance is not None:
+        gap = max(view.stop_distance - STOP_MARGIN + JAM_GAP, 0.1)
+        stop = idm_acceleration(view.speed, desired, gap, 0.0)
         if stop < accel:
             accel, reason = stop, view.stop_reason or "stop"
     return float(np.clip(accel, -B_MAX, A_MAX + 1.5)), reason
 
 
+def stopping_distance(speed: float, deceleration: float) -> float:
+    return speed * speed / (2 * deceleration)
+
+
+def must_stop_for_red(distance: float, speed: float) -> bool:
+    """A red light: stop unless even full braking would carry the front bumper more than RED_OVERSHOOT_M
+    past the line (the Leaderboard counts the tail crossing it, so a short overshoot is still no run)."""
+    return stopping_distance(speed, B_MAX) <= distance + RED_OVERSHOOT_M
+
+
 def must_stop_for_amber(distance: float, speed: float) -> bool:
-    """An amber light: stop if the line can be reached at comfortable braking, else drive through."""
-    return distance - STOP_MARGIN > speed * speed / (2 * B_COMFORT)
+    """An amber light: stop if the halt point can be reached at comfortable braking, else drive through.
+    The caller decides once per amber phase, so the choice does not flip while braking."""
+    return stopping_distance(speed, B_COMFORT) < distance - STOP_MARGIN
 
 
 def plan(

@@ -55,14 +55,14 @@ from clear.envs.carla.red_lights import RedLightCriterion
 from clear.envs.carla.route_plan import DenseRoute, RoutePlanner, global_route_planner
 from clear.envs.carla.route_xml import CarlaRoute, load_routes, route_by_id, weather_at
 from clear.envs.carla.server_slots import ServerSlot, claim_server_slot
-from clear.envs.carla.stop_signs import StopSignCriterion
+from clear.envs.carla.stop_signs import PROXIMITY, StopSign, StopSignCriterion, inside_box
 from clear.envs.carla.transforms import eta_to_pedals, steer_angle_to_carla, world_to_ego
 from clear.envs.controller import WaypointController
 from clear.envs.metrics import comfort_violations
 from clear.envs.privileged import PrivilegedState
 from clear.envs.protocol import route_end
 from clear.envs.reward import progress_term, soft_penalties, step_reward
-from clear.envs.route_expert import RouteView, must_stop_for_amber, plan
+from clear.envs.route_expert import RouteView, must_stop_for_amber, must_stop_for_red, plan
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +70,9 @@ SENSOR_WAIT_S = 10.0  # longest wait for the camera frame of a tick [s]
 LEAD_HALF_WIDTH = 1.8  # a vehicle ahead within this lateral distance [m] is the lead for the TTC factor
 LEAD_LOOKAHEAD_M, LEAD_LOOKAHEAD_STEP_M = 100.0, 5.0  # the privileged lead: this far along the lane ahead
 EXPERT_PATH_M = 40.0  # the route expert sees the route this far ahead (past the last anchor, 20 m)
-EXPERT_STOP_LOOKAHEAD_M = 60.0  # stop lines up to this far along the route ahead are the expert's
+# Stop lines up to 60 m + 4 s of driving ahead are the expert's: past IDM's desired gap to a standing
+# obstacle (about 100 m at 20 m/s), so a red light comes into view before it needs more than comfortable braking.
+EXPERT_STOP_LOOKAHEAD_M, EXPERT_STOP_LOOKAHEAD_S = 60.0, 4.0
 STOP_LINE_ON_ROUTE_M = 2.5  # a stop line's centre this close to the route is on it
 
 
@@ -228,7 +230,8 @@ class CarlaDriveEnv(gym.Env):
         self.done = False
         self._expert_controller = WaypointController(self.config.controller)  # the control arm's expert
         self._expert_reason = "follow"
-        self._obeyed_stop_signs: set[int] = set()  # signs the ego has stopped at this episode
+        self._obeyed_stop_signs: set[int] = set()  # signs the ego has stopped at (until it is PROXIMITY away)
+        self._amber_choices: dict[int, bool] = {}  # light id -> stop? decided once per amber phase
         frame = self.connection.tick()  # sensors deliver from the first tick on
         self.trajectory: list[tuple[float, float, float, float, float]] = []  # (t, x, y, heading, speed) per tick
         self.step_frames: list[int] = [0]  # trajectory index at each policy step (prep's labels)
@@ -550,11 +553,14 @@ class CarlaDriveEnv(gym.Env):
             found |= {(w.road_id, w.lane_id) for w in frontier}
         return found
 
-    def _lead(self, lane: Any, position: np.ndarray, heading: float) -> tuple[float, Any] | None:
-        """(bumper-to-bumper gap, actor) of the nearest vehicle ahead in the ego's lane, None if there is none."""
+    def _lead(
+        self, lane: Any, position: np.ndarray, heading: float, lanes: set[tuple[int, int]] | None = None
+    ) -> tuple[float, Any] | None:
+        """(bumper-to-bumper gap, actor) of the nearest vehicle ahead in ``lanes`` (default: the ego's lane and
+        every continuation of it, ``_lanes_ahead``), None if there is none."""
         best: tuple[float, Any] | None = None
         ego_half = float(self.ego.bounding_box.extent.x)
-        lanes = self._lanes_ahead(lane)
+        lanes = self._lanes_ahead(lane) if lanes is None else lanes
         for other in self._others():
             location = other.get_transform().location
             relative = world_to_ego(np.array([[location.x, location.y]]), position, math.degrees(heading))[0]
@@ -584,7 +590,10 @@ class CarlaDriveEnv(gym.Env):
         lane = self.map.get_waypoint(
             self._carla_location(), project_to_road=True, lane_type=self.carla.LaneType.Driving
         )
-        lead = self._lead(lane, position, heading) if lane is not None else None
+        lead = None
+        if lane is not None:  # the ego lane's continuations the route takes (not a junction's other branches)
+            on_route = self.dense.lanes_near(self.progress, LEAD_LOOKAHEAD_M) | {(lane.road_id, lane.lane_id)}
+            lead = self._lead(lane, position, heading, self._lanes_ahead(lane) & on_route)
         lead_speed = 0.0
         if lead is not None:
             velocity = lead[1].get_velocity()
@@ -600,41 +609,70 @@ class CarlaDriveEnv(gym.Env):
             stop_reason=stop_reason,
         )
 
-    def _along_route(self, point: tuple[float, float]) -> float | None:
+    def _along_route(self, point: tuple[float, float], lookahead: float) -> float | None:
         """Metres along the route from the ego's front bumper to ``point``, None if it is not on the route
-        within EXPERT_STOP_LOOKAHEAD_M ahead."""
-        s, distance = self.dense.project(np.asarray(point, dtype=float), self.progress, EXPERT_STOP_LOOKAHEAD_M / 2)
-        if distance > STOP_LINE_ON_ROUTE_M or s > self.progress + EXPERT_STOP_LOOKAHEAD_M:
+        within ``lookahead`` ahead."""
+        s, distance = self.dense.project(np.asarray(point, dtype=float), self.progress, lookahead / 2)
+        if distance > STOP_LINE_ON_ROUTE_M or s > self.progress + lookahead:
             return None
         return s - self.progress - float(self.ego.bounding_box.extent.x)
+
+    def _to_stop_sign(self, sign: StopSign, lookahead: float) -> float | None:
+        """Metres along the route from the ego's front bumper to where the route enters the sign's trigger
+        volume (the box ``StopSignCriterion`` tests), None if the route does not within ``lookahead``."""
+        first = self.dense.index_at(self.progress)
+        last = self.dense.index_at(self.progress + lookahead) + 1
+        for k in range(first, last):
+            if inside_box(tuple(self.dense.points[k]), sign.centre, sign.extent):
+                return float(self.dense.cumulative[k]) - self.progress - float(self.ego.bounding_box.extent.x)
+        return None
+
+    def _stop_sign_ahead(self, lookahead: float) -> list[tuple[float, str]]:
+        """The next stop sign's stop, as ``StopSignCriterion`` judges it: a sign is obeyed once the ego stood
+        still while the criterion targeted it. The criterion targets one sign at a time, so while its target
+        is obeyed no other sign can be, and the expert drives on until the target clears."""
+        signs = self.stop_signs
+        if signs.target is not None and signs.stopped:
+            self._obeyed_stop_signs.add(int(signs.target.actor.id))
+            return []
+        location = self._carla_location()
+        stops = []
+        for sign in signs.signs:
+            sign_id = int(sign.actor.id)
+            if math.hypot(sign.location[0] - location.x, sign.location[1] - location.y) > PROXIMITY:
+                self._obeyed_stop_signs.discard(sign_id)  # a route that comes back stops there again
+                continue
+            to_sign = self._to_stop_sign(sign, lookahead) if sign_id not in self._obeyed_stop_signs else None
+            if to_sign is not None:
+                stops.append((to_sign, "stop sign"))
+        return stops
 
     def _stop_ahead(self, speed: float) -> tuple[float | None, str]:
         """(distance, reason) to the nearest stop line the ego must stop at (see ``clear.envs.route_expert``)."""
         stops: list[tuple[float, str]] = []
         lights = self.carla.TrafficLightState
-        route_lanes = self.dense.lanes_near(self.progress, EXPERT_STOP_LOOKAHEAD_M)
+        lookahead = EXPERT_STOP_LOOKAHEAD_M + EXPERT_STOP_LOOKAHEAD_S * speed
+        route_lanes = self.dense.lanes_near(self.progress, lookahead)
         for entry in self.red_lights.lights:
-            state = entry.light.state
+            state, light_id = entry.light.state, int(entry.light.id)
+            if state != lights.Yellow:
+                self._amber_choices.pop(light_id, None)  # the next amber phase is decided afresh
             if state not in (lights.Red, lights.Yellow):
                 continue
             for line in entry.stops:
                 if (line.road_id, line.lane_id) not in route_lanes:
                     continue
                 centre = ((line.left[0] + line.right[0]) / 2, (line.left[1] + line.right[1]) / 2)
-                distance = self._along_route(centre)
-                if distance is None or distance < -1.0:  # passed: stopping now would block the junction
+                distance = self._along_route(centre, lookahead)
+                if distance is None:
                     continue
-                if state == lights.Red or must_stop_for_amber(distance, speed):
+                if state == lights.Red:
+                    stop = must_stop_for_red(distance, speed)
+                else:
+                    stop = self._amber_choices.setdefault(light_id, must_stop_for_amber(distance, speed))
+                if stop:
                     stops.append((distance, "red light" if state == lights.Red else "amber light"))
-        signs = self.stop_signs
-        if signs.target is not None and signs.stopped:
-            self._obeyed_stop_signs.add(int(signs.target.actor.id))
-        for sign in signs.signs:
-            if int(sign.actor.id) in self._obeyed_stop_signs:
-                continue
-            to_sign = self._along_route(sign.centre)
-            if to_sign is not None and to_sign - float(sign.extent.x) > -1.0:  # to its trigger volume's near edge
-                stops.append((to_sign - float(sign.extent.x), "stop sign"))
+        stops.extend(self._stop_sign_ahead(lookahead))
         if not stops:
             return None, ""
         return min(stops)
