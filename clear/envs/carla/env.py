@@ -382,7 +382,7 @@ class CarlaDriveEnv(gym.Env):
         on_lane = lane is not None
         on_route_lane = on_lane and (int(lane.road_id), int(lane.lane_id)) in self.dense.lanes_near(self.progress)
         on_route, off_road = lane_flags(on_route_lane, on_lane, cfg.protocol)
-        speed_limit = float(self.ego.get_speed_limit()) / 3.6
+        speed_limit = self._speed_limit()
         traffic, background = self._traffic_speeds(position, heading)
         self.metrics.record_step(
             speed,
@@ -456,6 +456,16 @@ class CarlaDriveEnv(gym.Env):
         location = self.ego.get_transform().location
         return np.array([location.x, location.y, location.z], dtype=float)
 
+    def _speed_limit(self) -> float:
+        """The posted limit where the ego is [m/s] (CARLA gives km/h)."""
+        return float(self.ego.get_speed_limit()) / 3.6
+
+    def _ego_lane(self) -> Any:
+        """The driving lane nearest the ego (projected onto the road), None where the map has none."""
+        return self.map.get_waypoint(
+            self._carla_location(), project_to_road=True, lane_type=self.carla.LaneType.Driving
+        )
+
     def _carla_location(self) -> Any:
         return self.ego.get_transform().location
 
@@ -517,8 +527,7 @@ class CarlaDriveEnv(gym.Env):
         if self.route is None:
             raise RuntimeError("call reset() before privileged_state()")
         position, heading, _ = self._pose()
-        driving = self.carla.LaneType.Driving
-        lane = self.map.get_waypoint(self._carla_location(), project_to_road=True, lane_type=driving)
+        lane = self._ego_lane()
         if lane is None:  # no driving lane anywhere near (project_to_road found none)
             raise RuntimeError("privileged_state(): the ego is on no driving lane of the map")
         left = self._same_way_lanes(lane, "get_left_lane")
@@ -527,7 +536,7 @@ class CarlaDriveEnv(gym.Env):
             lead_gap=self._lead_gap(lane, position, heading),
             lane=left + 1,
             lane_count=left + 1 + right,
-            speed_limit=float(self.ego.get_speed_limit()) / 3.6,
+            speed_limit=self._speed_limit(),
             command=int(self.dense.commands[self.dense.index_at(self.progress)]),
         )
 
@@ -587,9 +596,7 @@ class CarlaDriveEnv(gym.Env):
         first = self.dense.index_at(self.progress)
         last = self.dense.index_at(self.progress + EXPERT_PATH_M) + 2
         path = world_to_ego(self.dense.points[first:last], position, math.degrees(heading))
-        lane = self.map.get_waypoint(
-            self._carla_location(), project_to_road=True, lane_type=self.carla.LaneType.Driving
-        )
+        lane = self._ego_lane()
         lead = None
         if lane is not None:  # the ego lane's continuations the route takes (not a junction's other branches)
             on_route = self.dense.lanes_near(self.progress, LEAD_LOOKAHEAD_M) | {(lane.road_id, lane.lane_id)}
@@ -602,7 +609,7 @@ class CarlaDriveEnv(gym.Env):
         return RouteView(
             path=path,
             speed=speed,
-            speed_limit=float(self.ego.get_speed_limit()) / 3.6,
+            speed_limit=self._speed_limit(),
             lead_gap=None if lead is None else lead[0],
             lead_speed=lead_speed,
             stop_distance=stop_distance,
@@ -704,7 +711,7 @@ class CarlaDriveEnv(gym.Env):
         from clear.envs.drive_env import COMMANDS
 
         position, heading, speed = self._pose()
-        speed_limit = float(self.ego.get_speed_limit()) / 3.6
+        speed_limit = self._speed_limit()
         command = self.dense.commands[self.dense.index_at(self.progress)]
         return {
             "image": self._image,
