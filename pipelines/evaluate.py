@@ -77,7 +77,8 @@ from clear.eval.tables import (
 from clear.models.acting import FrozenVLAPolicy
 from clear.platform import ClusterConfig, SimPoolConfig, build_pool, connect, derive_seed, shutdown
 from clear.platform.episode_runner import EpisodeJob, EpisodeRunner
-from clear.platform.job_paths import check_stage_paths
+from clear.platform.job_paths import check_stage_paths, resolve_runs_root
+from clear.platform.runs_store import ensure_local
 from clear.platform.shared_storage import check_shared_storage
 from clear.platform.stages import (
     StageOptions,
@@ -270,7 +271,7 @@ class EvaluateConfig:
         validate_section("cluster", self.cluster)
         validate_section("tracking", self.tracking)
         check_stage_paths(self)  # in a Ray job, relative outputs would land in Ray's temporary copy
-        self.runs_root = str(Path(self.runs_root).resolve())
+        self.runs_root = resolve_runs_root(self.runs_root)
         self.tracking.tracking_uri = resolve_tracking_uri(self.tracking.tracking_uri)
         self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
 
@@ -349,8 +350,12 @@ class EvaluateRecipe:
     def setup(self) -> None:
         cfg = self.config
         payloads: dict[str, dict | None] = {}
+        if cfg.open_loop.enabled:  # inputs made on another node under an object-store runs_root: fetched
+            ensure_local(cfg.open_loop.data_dir, cfg.runs_root)
         for label, source in cfg.policies.items():
             assert source is not None
+            if source != EXPERT:
+                ensure_local(source, cfg.runs_root)
             try:
                 kind, payload, _ = check_source(source, cfg.env, cfg.il_speed_horizon_s)
             except StageInputError as error:  # name the row as well as the file

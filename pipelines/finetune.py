@@ -43,9 +43,10 @@ from clear.eval.validation import TERMINATIONS, ValidationConfig
 from clear.models.acting import PolicyConfig
 from clear.models.policy_checkpoint import DRIVING_SETTINGS
 from clear.platform import ClusterConfig, SimPoolConfig, connect, shutdown
-from clear.platform.job_paths import check_stage_paths
+from clear.platform.job_paths import check_stage_paths, resolve_runs_root
 from clear.platform.learner_group import check_retention, export_checkpoint_file, fit_learner_group
 from clear.platform.preemption import PreemptionConfig
+from clear.platform.runs_store import ensure_local
 from clear.platform.shared_storage import check_shared_storage
 from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
 from clear.platform.stepper import CollectionConfig
@@ -183,7 +184,7 @@ class FinetuneConfig:
         # runs/pretrain/latest/vla.pt -> the identity folder it points at now
         self.pretrain_checkpoint = str(Path(self.pretrain_checkpoint).resolve())
         check_stage_paths(self)  # in a Ray job, relative outputs would land in Ray's temporary copy
-        self.runs_root = str(Path(self.runs_root).resolve())
+        self.runs_root = resolve_runs_root(self.runs_root)
         self.tracking.tracking_uri = resolve_tracking_uri(self.tracking.tracking_uri)
         self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
 
@@ -329,6 +330,7 @@ def train_loop_per_worker(loop_config: dict) -> None:
     distributed = world > 1 and dist.is_available() and dist.is_initialized()
     device = ray.train.torch.get_device() if cfg.use_gpu else torch.device("cpu")
 
+    ensure_local(cfg.pretrain_checkpoint, cfg.runs_root)  # an object-store runs_root: fetched on this node
     vla_payload = read_checkpoint(cfg.pretrain_checkpoint)  # read once: every policy checkpoint embeds it
     vla, tokenizer, _ = model_from_payload(vla_payload, cfg.pretrain_checkpoint, map_location=device)
     env = cfg.env
@@ -571,6 +573,7 @@ class FinetuneRecipe:
         from clear.models.checkpoint import read_checkpoint
 
         cfg = self.config
+        ensure_local(cfg.pretrain_checkpoint, cfg.runs_root)  # pretrained on another node: from the store
         payload = read_checkpoint(cfg.pretrain_checkpoint)
         image = [payload["config"]["image_height"], payload["config"]["image_width"]]
         if image != [cfg.env.image_height, cfg.env.image_width]:
@@ -624,6 +627,7 @@ class FinetuneRecipe:
     def train(self):
         cfg = self.config
         assert self.stage is not None
+        storage_path, storage_filesystem = self.stage.train_storage()  # ray_train/: the folder's, or the store's
         return fit_learner_group(
             train_loop_per_worker,
             {"config": cfg, "run_id": self.tracker.run_id, "board": self.board, "identity": self.identity},
@@ -632,7 +636,8 @@ class FinetuneRecipe:
             cpus_per_worker=cfg.cpus_per_learner,
             learner_resource=cfg.cluster.learner_resource,
             run_name=self.stage.run_name,  # identity-derived: another config never resumes this run
-            storage_path=self.output / "ray_train",
+            storage_path=storage_path,
+            storage_filesystem=storage_filesystem,
             max_failures=cfg.max_failures,
             keep_checkpoints=cfg.keep_checkpoints,
         )

@@ -40,7 +40,7 @@ from clear.config import (
 )
 from clear.envs.drive_env import DriveEnvConfig
 from clear.platform import ClusterConfig, connect, shutdown
-from clear.platform.job_paths import check_stage_paths
+from clear.platform.job_paths import check_stage_paths, resolve_runs_root
 from clear.platform.stages import StageOptions, StageResult, StageRun, stage_identity
 from clear.platform.tracking import Tracker, TrackingConfig, probe_tracking
 from pipelines.evaluate import EvaluateConfig, run_evaluate
@@ -146,7 +146,7 @@ class FullConfig:
         validate_section("cluster", self.cluster)
         validate_section("tracking", self.tracking)
         check_stage_paths(self)  # in a Ray job, relative outputs would land in Ray's temporary copy
-        self.runs_root = str(Path(self.runs_root).resolve())
+        self.runs_root = resolve_runs_root(self.runs_root)
         for stage in STAGES:
             config = getattr(self, stage.name)
             for name, shared in (("cluster", self.cluster), ("tracking", self.tracking)):

@@ -61,7 +61,8 @@ from clear.envs.controller import world_to_ego
 from clear.envs.labels import LabelConfig, clean_label_steps, episode_labels
 from clear.envs.language import commentary, random_vqa
 from clear.platform import ClusterConfig, connect, shutdown
-from clear.platform.job_paths import check_stage_paths
+from clear.platform.job_paths import check_stage_paths, resolve_runs_root
+from clear.platform.runs_store import open_store
 from clear.platform.shared_storage import check_shared_storage
 from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
 from clear.platform.tracking import Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
@@ -153,7 +154,7 @@ class PrepConfig:
         validate_section("tracking", self.tracking)
         # Ray tasks do not run in the driver's working directory: shards must get absolute paths.
         check_stage_paths(self)  # in a Ray job, relative outputs would land in Ray's temporary copy
-        self.runs_root = str(Path(self.runs_root).resolve())
+        self.runs_root = resolve_runs_root(self.runs_root)
         self.tracking.tracking_uri = resolve_tracking_uri(self.tracking.tracking_uri)
         self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
 
@@ -282,6 +283,9 @@ def drive_shard(config: PrepConfig, route_ids: list[int], split: str, shard_path
     finally:
         env.close()
     entry = write_shard(rows, shard_path)
+    store = open_store(config.runs_root)
+    if store is not None:  # an object-store runs_root: the driver may be on another node
+        store.upload(shard_path)
     entry["route_ids"] = sorted(route_ids)  # also the routes whose samples were all dropped
     entry["split"] = split
     entry["episodes"] = episodes
@@ -340,6 +344,13 @@ class PrepRecipe:
                 )
         shards = _gather_with_progress(refs)
         shards.sort(key=lambda e: e["file"])
+        if self.stage.store is not None:  # shards driven on other nodes reach this one through the store
+            for entry in shards:
+                path = self.root / entry["file"]
+                if not path.is_file():
+                    self.stage.store.download(path)
+                if sha256_file(path) != entry["sha256"]:
+                    raise DatasetError(f"prep: shard {path} does not match the checksum its task reported")
         expert = expert_summary(shards)
         for split in splits:
             if not sum(e["rows"] for e in shards if e["split"] == split):

@@ -41,8 +41,9 @@ from clear.data.shards import DatasetError, Sample, load_split, load_tokenizer_j
 from clear.envs.open_loop import open_loop_metrics
 from clear.models.vla import VLAConfig
 from clear.platform import ClusterConfig, connect, shutdown
-from clear.platform.job_paths import check_stage_paths
+from clear.platform.job_paths import check_stage_paths, resolve_runs_root
 from clear.platform.learner_group import check_retention, export_checkpoint_file, fit_learner_group
+from clear.platform.runs_store import ensure_local
 from clear.platform.shared_storage import check_shared_storage
 from clear.platform.stages import (
     StageOptions,
@@ -122,7 +123,7 @@ class PretrainConfig:
         # resolved here, against the directory the job was started from.
         self.data_dir = str(Path(self.data_dir).resolve())  # runs/prep/latest -> the identity it points at
         check_stage_paths(self)  # in a Ray job, relative outputs would land in Ray's temporary copy
-        self.runs_root = str(Path(self.runs_root).resolve())
+        self.runs_root = resolve_runs_root(self.runs_root)
         self.tracking.tracking_uri = resolve_tracking_uri(self.tracking.tracking_uri)
         self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
 
@@ -252,6 +253,7 @@ def train_loop_per_worker(loop_config: dict) -> None:
     context = ray.train.get_context()
     rank, world = context.get_world_rank(), context.get_world_size()
     torch.manual_seed(cfg.seed)
+    ensure_local(cfg.data_dir, cfg.runs_root)  # an object-store runs_root: fetched on this learner's node
     manifest = read_manifest(cfg.data_dir, loop_config["dataset_hash"])
     tokenizer = tokenizer_from_json(load_tokenizer_json(cfg.data_dir, manifest))
     train = load_split(cfg.data_dir, "train")  # every rank holds all: each epoch deals them out anew (rank_order)
@@ -391,6 +393,7 @@ class PretrainRecipe:
 
     def identify(self) -> str:
         """Check the dataset (before anything starts) and compute this run's identity from it."""
+        ensure_local(self.config.data_dir, self.config.runs_root)  # prepped on another node: from the store
         self.manifest = open_dataset(self.config.data_dir, self.config.num_workers)
         if self.manifest["image_shape"][:2] != [self.config.model.image_height, self.config.model.image_width]:
             raise ConfigError(
@@ -434,6 +437,7 @@ class PretrainRecipe:
     def train(self):
         cfg = self.config
         assert self.stage is not None
+        storage_path, storage_filesystem = self.stage.train_storage()  # ray_train/: the folder's, or the store's
         return fit_learner_group(
             train_loop_per_worker,
             {
@@ -447,7 +451,8 @@ class PretrainRecipe:
             cpus_per_worker=cfg.cpus_per_worker,
             learner_resource=cfg.cluster.learner_resource,
             run_name=self.stage.run_name,  # identity-derived: another config never resumes this run
-            storage_path=self.output / "ray_train",
+            storage_path=storage_path,
+            storage_filesystem=storage_filesystem,
             max_failures=cfg.max_failures,
             keep_checkpoints=cfg.keep_checkpoints,
         )

@@ -1,6 +1,7 @@
 """The path rule for Ray jobs (clear/platform/job_paths.py); the real `ray job submit` is in test_services.py."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -8,12 +9,13 @@ from clear.config import ConfigError
 from clear.platform.job_paths import (
     JOB_CONFIG_ENV_VAR,
     check_job_paths,
-    check_posix_storage,
     in_ray_working_dir_copy,
     ray_job_submission_id,
     relative_tracking_path,
+    resolve_runs_root,
     running_as_ray_job,
 )
+from clear.platform.runs_store import check_runs_root
 
 JOB_ENV = {JOB_CONFIG_ENV_VAR: json.dumps({"runtime_env": {}, "metadata": {"job_submission_id": "raysubmit_abc"}})}
 RAY_COPY = "/tmp/ray/session_2026/runtime_resources/working_dir_files/_ray_pkg_0123abcd"
@@ -93,12 +95,17 @@ def test_detection_uses_the_process_environment(monkeypatch, tmp_path):
         check_job_paths({"prep.output_dir": "runs/data"}, "http://127.0.0.1:5000")
 
 
-def test_a_storage_uri_as_the_runs_folder_is_refused_in_and_out_of_a_job():
-    # It used to become a local folder named "s3:/bucket/clear" under the working directory.
-    for uri in ("s3://bucket/clear", "gs://bucket/runs"):
-        with pytest.raises(ConfigError, match=r"config key 'finetune.runs_root': .* is a storage URI.*POSIX"):
-            check_posix_storage("finetune.runs_root", uri)
+def test_the_runs_folder_is_a_path_or_an_object_store_uri():
+    # A URI of another scheme used to become a local folder named "ftp:/host/clear" under the working directory.
+    for uri in ("s3://bucket/clear", "gs://bucket/runs", "hdfs://namenode/clear", "s3://KEY:SECRET@bucket/x"):
+        check_runs_root("finetune.runs_root", uri)
+        assert resolve_runs_root(uri) == uri
     with pytest.raises(ConfigError, match=r"'runs_root': 'file:///mnt/clear' is a URI; pass the plain path '/mnt"):
-        check_posix_storage("runs_root", "file:///mnt/clear")
-    check_posix_storage("runs_root", "/mnt/clear/runs")
-    check_posix_storage("runs_root", "runs")  # relative paths are check_job_paths' business
+        check_runs_root("runs_root", "file:///mnt/clear")
+    with pytest.raises(
+        ConfigError, match=r"config key 'finetune.runs_root': 'ftp://\*\*\*@host/x' has the scheme 'ftp'"
+    ):
+        check_runs_root("finetune.runs_root", "ftp://user:pw@host/x")  # the password is not echoed
+    check_runs_root("runs_root", "/mnt/clear/runs")
+    check_runs_root("runs_root", "runs")  # relative paths are check_job_paths' business
+    assert resolve_runs_root("runs") == str(Path("runs").resolve())

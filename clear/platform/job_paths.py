@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from clear.config import ConfigError
+from clear.platform.runs_store import check_runs_root, is_store_uri
 
 # Set by Ray's job supervisor on every entrypoint it starts (ray/_private/runtime_env/constants.py);
 # its metadata carries the job's submission id.
@@ -113,21 +114,9 @@ def check_job_paths(
         )
 
 
-def check_posix_storage(key: str, value: str) -> None:
-    """Refuse a storage URI where a stage needs a filesystem path.
-
-    Stage folders are published by atomic rename and guarded by file locks (``clear.platform.stages``), which
-    object stores do not offer; a URI given as a path would silently become a local folder named
-    ``s3:/bucket/...``. On a cluster, mount shared storage (NFS, EFS, Lustre) at the same path on every node.
-    """
-    if value.startswith("file://"):
-        raise ConfigError(f"config key '{key}': {value!r} is a URI; pass the plain path {value[len('file://') :]!r}")
-    if _has_scheme(value):
-        raise ConfigError(
-            f"config key '{key}': {value!r} is a storage URI, but stage folders need a POSIX filesystem "
-            "(atomic renames, file locks); mount the storage on every node (e.g. NFS at /mnt/clear) and pass "
-            "that path. Object-store URIs are not supported as the runs folder."
-        )
+def resolve_runs_root(value: str) -> str:
+    """An absolute runs folder; an object-store URI as given (``clear.platform.runs_store``)."""
+    return value if is_store_uri(value) else str(Path(value).resolve())
 
 
 def check_stage_paths(config: Any, prefix: str = "") -> None:
@@ -135,7 +124,7 @@ def check_stage_paths(config: Any, prefix: str = "") -> None:
     artifact root (a tracking server keeps artifacts itself). Call it before the paths are resolved."""
     tracking = config.tracking
     key = f"{prefix}tracking.tracking_uri"
-    check_posix_storage(f"{prefix}runs_root", str(config.runs_root))
+    check_runs_root(f"{prefix}runs_root", str(config.runs_root))
     check_job_paths({f"{prefix}runs_root": config.runs_root}, tracking.tracking_uri, tracking_key=key)
     if str(tracking.tracking_uri).startswith("sqlite:"):  # (checked after the store itself, which names the fix)
         check_job_paths({f"{prefix}tracking.artifact_root": tracking.artifact_root}, tracking.tracking_uri)

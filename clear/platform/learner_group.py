@@ -34,12 +34,15 @@ def fit_learner_group(
     cpus_per_worker: float,
     learner_resource: str,
     run_name: str,
-    storage_path: Path,
+    storage_path: str | Path,
     max_failures: int,
+    storage_filesystem: Any = None,
     keep_checkpoints: int | None = None,
 ) -> Any:
     """Run ``train_loop`` on ``num_workers`` workers, each needing {CPU, learner tag: 1}; the Ray Train result.
 
+    ``storage_path`` / ``storage_filesystem``: where Ray Train keeps checkpoints (a pyarrow.fs filesystem for
+    an object store, ``StageRun.train_storage``; None: the local file system).
     ``keep_checkpoints``: how many of the latest checkpoints stay on storage (None: all). A resumed or
     restarted run needs only the latest; at paper scale every checkpoint embeds the 1B VLA."""
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
@@ -54,6 +57,7 @@ def fit_learner_group(
         run_config=RunConfig(
             name=run_name,
             storage_path=str(storage_path),
+            storage_filesystem=storage_filesystem,
             failure_config=FailureConfig(max_failures=max_failures),
             checkpoint_config=CheckpointConfig(num_to_keep=keep_checkpoints),
         ),

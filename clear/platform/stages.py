@@ -17,6 +17,10 @@ Layout, ``<runs_root>/<stage>/<identity>/``:
     complete.json  written last, atomically: the outputs and the SHA-256 and size of each of their files
     ...            the stage's own files (Ray Train storage in ray_train/, vla.pt, dataset shards)
 
+An object-store ``runs_root`` (``s3://...``): the same layout in this node's cache of the store, each
+completed folder published there and fetched from there by a node that lacks it
+(``clear.platform.runs_store``); Ray Train's storage is in the store.
+
 ``<runs_root>/<stage>/latest`` is a relative symlink to the identity that last completed or was reused
 (replaced atomically), so ``runs/pretrain/latest/vla.pt`` is always a finished checkpoint.
 
@@ -81,6 +85,7 @@ from mlflow.exceptions import MlflowException
 from clear.atomic import write_json_atomic
 from clear.config import StageInputError
 from clear.data.shards import sha256_file
+from clear.platform.runs_store import StoreMismatchError, open_store
 from clear.platform.tracking import PARENT_TAG, Tracker
 
 IDENTITY_LENGTH = 12  # hex digits: folder names stay short, collisions stay out of reach (48 bits)
@@ -231,7 +236,9 @@ class StageRun:
         self.stage, self.identity, self.tracker = stage, identity, tracker
         self.options = options or StageOptions()
         self.reuse = reuse
-        self.stage_dir = Path(runs_root).resolve() / stage
+        # An object-store runs_root: this folder is the node's cache of it, published on completion.
+        self.store = open_store(runs_root)
+        self.stage_dir = (self.store.cache if self.store is not None else Path(runs_root).resolve()) / stage
         self.folder = self.stage_dir / identity
         self.run_name = f"{stage}-{identity}"  # the MLflow run name and the Ray Train run name
         self.resumed = False  # an earlier attempt's MLflow run was reopened
@@ -311,13 +318,18 @@ class StageRun:
             fresh_because = "forced"
         elif marker is not None and not self.reuse:
             fresh_because = "new attempt after a completed one"
+        elif self.store is not None and self.reuse:
+            fetched, fresh_because = self._from_store(marker)
+            if fetched is not None:
+                return self._reuse(fetched, params, tags)
         elif marker is not None:
             problem = verify_outputs(self.folder, marker)
             if problem is None:
                 return self._reuse(marker, params, tags)
             fresh_because = f"outputs failed verification: {problem}"
-            print(f"{self.stage}: {self.run_name} is rebuilt: {problem}", file=sys.stderr)
         if fresh_because is not None:
+            if "verification" in fresh_because:
+                print(f"{self.stage}: {self.run_name} is rebuilt: {fresh_because}", file=sys.stderr)
             self.clear()
             (self.folder / RUN_FILE).unlink(missing_ok=True)
             tags["fresh_because"] = fresh_because
@@ -356,6 +368,24 @@ class StageRun:
         )
         self._write_holder()
         return None
+
+    def _from_store(self, marker: dict[str, Any] | None) -> tuple[dict[str, Any] | None, str | None]:
+        """An object-store runs_root: (a verified marker to reuse, or None and why to rebuild, or None and
+        None: resume or start). The cache's own copy first; else the published one, fetched and checked
+        file by file (completed on another node, or this node's cache was wiped)."""
+        assert self.store is not None
+        problem = None
+        if marker is not None:
+            problem = verify_outputs(self.folder, marker)
+            if problem is None:
+                return marker, None
+        try:
+            fetched = self.store.fetch(self.folder)
+        except StoreMismatchError as error:
+            return None, f"published outputs failed verification: {error}"
+        if fetched is not None:
+            return fetched, None
+        return None, None if problem is None else f"outputs failed verification: {problem}"
 
     def _reuse(self, marker: Mapping[str, Any], params: Mapping[str, Any], tags: dict[str, str]) -> StageResult:
         producer = str(marker.get("mlflow_run_id", ""))
@@ -429,8 +459,11 @@ class StageRun:
 
     # -- the folder -------------------------------------------------------------------------------------
     def clear(self) -> None:
-        """Remove what an earlier attempt left in the folder (its lock and MLflow record stay)."""
+        """Remove what an earlier attempt left in the folder (its lock and MLflow record stay), and in the
+        store its published copy and Ray Train checkpoints."""
         (self.folder / COMPLETE_FILE).unlink(missing_ok=True)  # first: a half-cleared folder is never "complete"
+        if self.store is not None:
+            self.store.clear(self.folder)
         for child in self.folder.iterdir():
             if child.name in (LOCK_FILE, RUN_FILE):
                 continue
@@ -469,12 +502,21 @@ class StageRun:
             },
         }
         self.tracker.set_tags({f"output.{name}": str(path) for name, path in outputs.items()})
+        if self.store is not None:  # before the local marker: a failed upload leaves the stage incomplete
+            self.store.publish(self.folder, marker)
         write_json_atomic(self.folder / COMPLETE_FILE, marker)
         self.tracker.end("FINISHED")
         self._started = False
         self._point_latest()
         self.result = StageResult(self.stage, self.identity, self.folder, self.tracker.active_run_id, outputs)
         return self.result
+
+    def train_storage(self) -> tuple[str, Any]:
+        """Ray Train's ``storage_path`` and ``storage_filesystem`` for this stage: ``ray_train/`` in the
+        folder (filesystem None: local), or in the store for an object-store runs_root."""
+        if self.store is not None:
+            return self.store.train_storage(self.folder)
+        return str(self.folder / "ray_train"), None
 
     def close(self, status: str = "FAILED") -> None:
         """End the MLflow run with ``status`` unless it completed or was reused; release the lock."""
