@@ -64,6 +64,7 @@ from clear.eval.tables import write_csv_rows
 from clear.models.acting import ACTION_SPACES
 from clear.platform import connect, shutdown
 from clear.platform.job_paths import check_job_paths
+from clear.platform.runs_store import scrub
 from clear.platform.stages import StageOptions, StageRun, stage_identity
 from clear.platform.tracking import PARENT_TAG, Tracker, probe_tracking
 from pipelines.evaluate import LABEL_PATTERN, run_evaluate
@@ -345,8 +346,8 @@ def run_ablation(
             provenance.update(
                 parent_run_id=parent_id,
                 mlflow_uri=tracker.uri,
-                prep=to_dict(config.prep),
-                pretrain=to_dict(config.pretrain),
+                prep=scrub(to_dict(config.prep)),
+                pretrain=scrub(to_dict(config.pretrain)),
                 pretrain_val=pretrain_validation(tracker, shared["pretrain"].producer_run_id, ref_summary),
             )
             files, extra_metrics, report = report_reproduction(config, arms, runs, reference_runs, provenance, folder)

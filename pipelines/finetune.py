@@ -46,7 +46,7 @@ from clear.platform import ClusterConfig, SimPoolConfig, connect, shutdown
 from clear.platform.job_paths import check_stage_paths, resolve_runs_root
 from clear.platform.learner_group import check_retention, export_checkpoint_file, fit_learner_group
 from clear.platform.preemption import PreemptionConfig
-from clear.platform.runs_store import ensure_local
+from clear.platform.runs_store import ensure_local, scrub
 from clear.platform.shared_storage import check_shared_storage
 from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
 from clear.platform.stepper import CollectionConfig
@@ -524,7 +524,7 @@ def train_loop_per_worker(loop_config: dict) -> None:
                                 "agent": {k: v.detach().cpu() for k, v in agent.state_dict().items()},
                                 "optimizer": optimizer.state_dict(),
                                 "counters": dict(counters),
-                                "config": to_dict(cfg),
+                                "config": scrub(to_dict(cfg)),
                                 "identity": loop_config["identity"],
                                 "pending_metrics": metrics_buffer.pending(),
                             },

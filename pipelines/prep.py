@@ -62,7 +62,7 @@ from clear.envs.labels import LabelConfig, clean_label_steps, episode_labels
 from clear.envs.language import commentary, random_vqa
 from clear.platform import ClusterConfig, connect, shutdown
 from clear.platform.job_paths import check_stage_paths, resolve_runs_root
-from clear.platform.runs_store import open_store
+from clear.platform.runs_store import open_store, scrub
 from clear.platform.shared_storage import check_shared_storage
 from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
 from clear.platform.tracking import Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
@@ -377,7 +377,7 @@ class PrepRecipe:
             "samples": sum(e["rows"] for e in shards),
             "expert_episodes": expert,
             "prep_seconds": time.perf_counter() - started,
-            "config": to_dict(self.config),
+            "config": scrub(to_dict(self.config)),
         }
         path = write_manifest(self.root, manifest)
         self.tracker.log_metrics(

@@ -103,7 +103,7 @@ def test_the_runs_folder_is_a_path_or_an_object_store_uri():
     with pytest.raises(ConfigError, match=r"'runs_root': 'file:///mnt/clear' is a URI; pass the plain path '/mnt"):
         check_runs_root("runs_root", "file:///mnt/clear")
     with pytest.raises(
-        ConfigError, match=r"config key 'finetune.runs_root': 'ftp://\*\*\*@host/x' has the scheme 'ftp'"
+        ConfigError, match=r"config key 'finetune.runs_root': 'ftp://user:\*\*\*@host/x' has the scheme 'ftp'"
     ):
         check_runs_root("finetune.runs_root", "ftp://user:pw@host/x")  # the password is not echoed
     check_runs_root("runs_root", "/mnt/clear/runs")

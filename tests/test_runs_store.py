@@ -24,6 +24,7 @@ from clear.platform.runs_store import (
     ensure_local,
     open_store,
     redact,
+    scrub,
 )
 from clear.platform.stages import StageOptions, StageRun
 from clear.platform.tracking import Tracker, TrackingConfig
@@ -90,7 +91,7 @@ def test_a_published_folder_is_fetched_on_another_node_file_by_file_verified(run
     folder, marker = _stage_folder(here)
     here.publish(folder, marker)
     assert _objects(here) == {"toy/abc123/out.bin", "toy/abc123/sub/notes.txt", f"toy/abc123/{COMPLETE_FILE}"}
-    assert "testing:testing" not in here.shown and "***@clear-test" in here.shown
+    assert "testing:testing" not in here.shown and "testing:***@clear-test" in here.shown
 
     monkeypatch.setenv("CLEAR_CACHE_DIR", str(tmp_path / "node-b"))
     there = open_store(runs_uri)
@@ -109,6 +110,10 @@ def test_a_published_folder_is_fetched_on_another_node_file_by_file_verified(run
     with pytest.raises(StoreMismatchError, match=r"toy/abc123/out.bin does not match the checksum"):
         there.fetch(other)
     assert not (other / COMPLETE_FILE).exists() and not (other / "out.bin").exists()
+
+    there.fs.delete_file(there.remote(other / "out.bin"))  # expired in the store: refused by name, not an OSError
+    with pytest.raises(StoreMismatchError, match=r"toy/abc123/out.bin is listed in its complete.json but missing"):
+        there.fetch(other)
 
 
 def test_complete_json_goes_last_so_an_interrupted_publish_is_not_complete(runs_uri, tmp_path, monkeypatch):
@@ -137,7 +142,7 @@ def test_a_stage_run_publishes_is_reused_on_another_node_and_a_rebuild_clears_th
     monkeypatch.setenv("CLEAR_CACHE_DIR", str(tmp_path / "node-a"))
     first = StageRun(runs_uri, "toy", "id1", tracker)
     assert first.store is not None and first.folder.is_relative_to(tmp_path / "node-a")
-    assert first.open({}) is None
+    assert first.open({"runs_root": runs_uri}) is None
     storage_path, storage_fs = first.train_storage()
     assert storage_fs is first.store.fs and storage_path == f"{first.store.root}/toy/id1/ray_train"
     with storage_fs.open_output_stream(f"{storage_path}/checkpoint_0/state.pt") as sink:
@@ -145,7 +150,15 @@ def test_a_stage_run_publishes_is_reused_on_another_node_and_a_rebuild_clears_th
     (first.folder / "result.txt").write_text("42")
     made = first.complete({"result": first.folder / "result.txt"})
     first.close()
-    assert _objects(first.store, "toy/id1") == {"result.txt", COMPLETE_FILE, "ray_train/checkpoint_0/state.pt"}
+    assert _objects(first.store, "toy/id1") == {
+        "result.txt",
+        COMPLETE_FILE,
+        "run.json",
+        "ray_train/checkpoint_0/state.pt",
+    }
+
+    params = tracker.client.get_run(made.mlflow_run_id).data.params
+    assert params["runs_root"].startswith("s3://testing:***@") and "testing:testing" not in str(params)
 
     monkeypatch.setenv("CLEAR_CACHE_DIR", str(tmp_path / "node-b"))
     second = StageRun(runs_uri, "toy", "id1", tracker)
@@ -154,11 +167,44 @@ def test_a_stage_run_publishes_is_reused_on_another_node_and_a_rebuild_clears_th
     assert reused is not None and reused.reused_from == made.mlflow_run_id
     assert reused.outputs["result"].read_text() == "42" and reused.folder.is_relative_to(tmp_path / "node-b")
 
+    # The store lost its copy: the cache's verified one is published again.
+    second.store.fs.delete_file(second.store.remote(second.folder / COMPLETE_FILE))
+    again = StageRun(runs_uri, "toy", "id1", tracker)
+    assert again.open({"runs_root": runs_uri}) is not None
+    again.close()
+    assert second.store.read_marker(second.folder) == json.loads((second.folder / COMPLETE_FILE).read_text())
+
     # Forced: the published copy and its Ray Train checkpoints go before the new attempt starts.
     forced = StageRun(runs_uri, "toy", "id1", tracker, StageOptions(force=True))
     assert forced.open({}) is None
-    assert _objects(forced.store, "toy/id1") == set() and not (forced.folder / "result.txt").exists()
-    forced.close("KILLED")
+    assert _objects(forced.store, "toy/id1") == {"run.json"}  # only the new attempt's record
+    assert not (forced.folder / "result.txt").exists()
+    (forced.folder / "result.txt").write_text("43")  # this build's result differs (another seed of chance)
+    rebuilt = forced.complete({"result": forced.folder / "result.txt"})
+    forced.close()
+
+    # Node a still holds the first build, verified: the store's build wins.
+    monkeypatch.setenv("CLEAR_CACHE_DIR", str(tmp_path / "node-a"))
+    back = StageRun(runs_uri, "toy", "id1", tracker)
+    seen = back.open({})
+    back.close()
+    assert seen is not None and seen.reused_from == rebuilt.mlflow_run_id
+    assert seen.outputs["result"].read_text() == "43"
+
+
+def test_an_attempt_killed_on_one_node_resumes_on_another(runs_uri, tmp_path, monkeypatch):
+    tracker = Tracker(TrackingConfig(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}"))
+    monkeypatch.setenv("CLEAR_CACHE_DIR", str(tmp_path / "node-a"))
+    first = StageRun(runs_uri, "toy", "id3", tracker)
+    assert first.open({}) is None
+    started = tracker.run_id
+    first.close("KILLED")  # killed before complete.json: run.json and the checkpoints are in the store
+
+    monkeypatch.setenv("CLEAR_CACHE_DIR", str(tmp_path / "node-b"))
+    second = StageRun(runs_uri, "toy", "id3", tracker)
+    assert second.open({}) is None
+    assert second.resumed and tracker.run_id == started and tracker.tags(started)["attempts"] == "2"
+    second.close("KILLED")
 
 
 def test_a_store_copy_that_fails_verification_is_rebuilt_not_reused(runs_uri, tmp_path, monkeypatch, capsys):
@@ -177,7 +223,7 @@ def test_a_store_copy_that_fails_verification_is_rebuilt_not_reused(runs_uri, tm
     assert second.open({}) is None  # not reused: a fresh attempt
     assert "published outputs failed verification" in capsys.readouterr().err
     assert tracker.tags(tracker.run_id)["fresh_because"].startswith("published outputs failed verification")
-    assert _objects(second.store, "toy/id2") == set()
+    assert _objects(second.store, "toy/id2") == {"run.json"}  # only the new attempt's record
     second.close("KILLED")
 
 
@@ -190,6 +236,11 @@ def test_ensure_local_fetches_the_stage_folder_holding_a_path(runs_uri, tmp_path
     wanted = folder / "sub" / "notes.txt"
     assert ensure_local(wanted, runs_uri) == str(wanted)
     assert wanted.read_bytes() == b"made by the toy stage" and (folder / COMPLETE_FILE).is_file()
+    # A folder a task of this node half-wrote (no complete.json): fetched, not taken as it is.
+    (folder / COMPLETE_FILE).unlink()
+    wanted.write_text("half")
+    assert ensure_local(wanted, runs_uri) == str(wanted)
+    assert wanted.read_bytes() == b"made by the toy stage" and (folder / COMPLETE_FILE).is_file()
     with pytest.raises(StageInputError, match=r"is not on this node, and .*toy/other is not published"):
         ensure_local(store.cache / "toy" / "other" / "x.pt", runs_uri)
     local = tmp_path / "elsewhere.txt"
@@ -198,8 +249,20 @@ def test_ensure_local_fetches_the_stage_folder_holding_a_path(runs_uri, tmp_path
 
 
 def test_redact_hides_credentials_only():
-    assert redact("s3://AKIA:secret@bucket/x?region=eu") == "s3://***@bucket/x?region=eu"
+    assert redact("s3://AKIA:secret@bucket/x?region=eu") == "s3://AKIA:***@bucket/x?region=eu"
+    assert (
+        redact("abfs://container@account.dfs.core.windows.net/x") == "abfs://container@account.dfs.core.windows.net/x"
+    )
     assert redact("gs://bucket/x") == "gs://bucket/x"
+    assert scrub({"a": ["runs_root=s3://k:s@b/x", 3], "b": "/plain"}) == {
+        "a": ["runs_root=s3://k:***@b/x", 3],
+        "b": "/plain",
+    }
+    # two containers of one account are two stores: two caches
+    assert (
+        open_store("abfs://one@acct.dfs.core.windows.net/r").cache
+        != open_store("abfs://two@acct.dfs.core.windows.net/r").cache
+    )
 
 
 # -- the stages on the cluster --------------------------------------------------------------------------------
@@ -219,6 +282,7 @@ def test_prep_and_pretrain_on_the_cluster_keep_everything_in_the_store(ray_clust
     store = prep.stage.store
     assert store is not None and {e["node_id"] for e in manifest["shards"]} == {ray_cluster.sim_node_id}
     identity = prep.stage.identity
+    assert "testing:testing" not in json.dumps(manifest["config"])  # the secret stays out of the dataset
     published = _objects(store, f"prep/{identity}")
     assert {e["file"] for e in manifest["shards"]} | {"manifest.json", "tokenizer.json", COMPLETE_FILE} <= published
 

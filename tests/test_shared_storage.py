@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from clear.config import ConfigError
+from clear.platform.runs_store import cache_folder
 from clear.platform.shared_storage import MARKER_PREFIX, check_shared_storage
 
 NODES = [{"NodeID": "a" * 56, "NodeManagerAddress": "10.0.0.1"}, {"NodeID": "b" * 56, "NodeManagerAddress": "10.0.0.7"}]
@@ -55,6 +56,22 @@ def test_shared_paths_pass_and_storage_uris_are_not_probed(tmp_path):
     )
     assert checked == ["a" * 56, "b" * 56]
     assert len(asked) == 2 and all(len(paths) == 1 and MARKER_PREFIX in paths[0] for paths in asked)
+
+
+def test_inputs_in_an_object_store_runs_roots_cache_are_not_probed(tmp_path):
+    # Each node fetches them from the store itself (clear/platform/runs_store.py ensure_local).
+    asked: list[list[str]] = []
+    runs_root = "s3://bucket/clear/runs"  # not opened: no region lookup, no network
+    dataset = cache_folder(runs_root) / "prep" / "0123456789ab"
+    local = tmp_path / "vla.pt"
+    local.write_bytes(b"weights")
+    check_shared_storage(
+        {"runs_root": runs_root},
+        {"data_dir": str(dataset), "pretrain_checkpoint": str(local)},
+        nodes=NODES,
+        probe=lambda node, paths: asked.append(list(paths)) or [True] * len(paths),
+    )
+    assert asked == [[str(local)], [str(local)]]
 
 
 def test_on_a_real_multi_node_cluster_each_node_runs_the_check(ray_cluster, tmp_path):

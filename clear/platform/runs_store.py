@@ -20,8 +20,9 @@ a local ``runs_root``, and the store holds the published copy every node reaches
 - inputs on another node: a Ray task that writes into the stage folder uploads its file (``upload``), and a
   learner or a stage handed a cache path its node lacks fetches that stage folder first (``ensure_local``).
 
-The cache is ``$CLEAR_CACHE_DIR/runs/<name of the URI>`` (default ``<tmp>/clear-cache``). Stages hand each
-other cache paths, so it must be the same path on every node; the default is.
+The cache is ``$CLEAR_CACHE_DIR/runs/<name of the URI>`` (default ``/tmp/clear-cache``). Stages hand each
+other cache paths, so it must be the same path on every node: leave it unset, or set it in every node's
+environment (Ray workers inherit the raylet's environment, not the driver's).
 
 Not provided: a lock across nodes. Two drivers on different nodes that run one identity at the same time
 both build it; the store keeps the last publish (both are results of the same config), and a mix of the two
@@ -30,12 +31,13 @@ fails verification and is rebuilt. ``latest`` links exist in each node's cache o
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
 import posixpath
 import re
-import tempfile
+import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import lru_cache
@@ -50,6 +52,8 @@ from clear.data.shards import sha256_file
 # The pyarrow.fs schemes of an object store or a distributed file system (file:// is a local path).
 STORE_SCHEMES = ("s3", "gs", "gcs", "hdfs", "viewfs", "abfs", "abfss")
 CACHE_ENV = "CLEAR_CACHE_DIR"
+DEFAULT_CACHE = "/tmp/clear-cache"
+FETCH_LOCK = ".fetch.lock"  # held while one process of a node mirrors a folder; the others wait for it
 COMPLETE_FILE = "complete.json"  # the same name as clear.platform.stages.COMPLETE_FILE
 TRAIN_STORAGE = "ray_train"  # Ray Train's storage inside a stage folder, as under a local runs_root
 
@@ -69,11 +73,25 @@ def is_store_uri(value: str | os.PathLike[str]) -> bool:
 
 
 def redact(uri: str) -> str:
-    """``uri`` without the credentials a user may put in it (``s3://KEY:SECRET@bucket/...``)."""
+    """``uri`` without the secret a user may put in it (``s3://KEY:SECRET@bucket/...`` -> ``s3://KEY:***@...``).
+    The user part stays: on ``abfs://`` and ``hdfs://`` it names the container or the user."""
     parts = urlsplit(uri)
-    if "@" not in parts.netloc:
+    if parts.password is None:
         return uri
-    return urlunsplit(parts._replace(netloc="***@" + parts.netloc.rsplit("@", 1)[1]))
+    userinfo, host = parts.netloc.rsplit("@", 1)
+    return urlunsplit(parts._replace(netloc=f"{userinfo.split(':', 1)[0]}:***@{host}"))
+
+
+def scrub(value: Any) -> Any:
+    """``value`` (a config as plain data, a command line) with every store URI's secret redacted: what goes
+    to MLflow params, manifests and lock files."""
+    if isinstance(value, str):
+        return re.sub(r"[A-Za-z][A-Za-z0-9+.-]*://[^\s'\"]+", lambda m: redact(m.group(0)), value)
+    if isinstance(value, Mapping):
+        return {key: scrub(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [scrub(item) for item in value]
+    return value
 
 
 def check_runs_root(key: str, value: str) -> None:
@@ -90,7 +108,9 @@ def check_runs_root(key: str, value: str) -> None:
 
 
 def cache_base() -> Path:
-    return Path(os.environ.get(CACHE_ENV) or Path(tempfile.gettempdir()) / "clear-cache").expanduser().resolve()
+    # Not tempfile.gettempdir(): TMPDIR differs between a login shell and a Ray worker, and stages hand each
+    # other cache paths, so the default must be the same on every node.
+    return Path(os.environ.get(CACHE_ENV) or DEFAULT_CACHE).expanduser().resolve()
 
 
 def _cache_name(uri: str) -> str:
@@ -150,26 +170,38 @@ class RunsStore:
 
     def read_marker(self, folder: str | os.PathLike[str]) -> dict[str, Any] | None:
         """The store's complete.json of a stage folder (None: not published)."""
-        from pyarrow.fs import FileType
-
-        remote = posixpath.join(self.remote(folder), COMPLETE_FILE)
-        if self._info(remote).type != FileType.File:
-            return None
-        with self.fs.open_input_stream(remote) as source:
-            try:
-                marker = json.loads(source.read().decode())
-            except (UnicodeDecodeError, json.JSONDecodeError):
-                return None
-        return marker if isinstance(marker, dict) else None
+        return self.read_json(Path(folder) / COMPLETE_FILE)
 
     def publish(self, folder: str | os.PathLike[str], marker: Mapping[str, Any]) -> None:
         """Upload the files ``marker`` lists, then the marker itself: complete.json comes last."""
         folder = Path(folder)
         for relative in sorted(marker["files"]):
             self.upload(folder / relative)
-        remote = posixpath.join(self.remote(folder), COMPLETE_FILE)
-        with self.fs.open_output_stream(remote) as sink:
-            sink.write(json.dumps(marker, indent=2, sort_keys=True).encode())
+        self.put_json(folder / COMPLETE_FILE, marker)
+
+    def put_json(self, local: str | os.PathLike[str], payload: Mapping[str, Any]) -> None:
+        """Write a small JSON object to the store under a temporary name, then move it into place: on file
+        systems that show a file while it is written (HDFS, ABFS) nobody reads half a marker."""
+        remote = self.remote(local)
+        staging = f"{remote}.{uuid.uuid4().hex}.tmp"
+        self.fs.create_dir(posixpath.dirname(remote), recursive=True)
+        with self.fs.open_output_stream(staging) as sink:
+            sink.write(json.dumps(payload, indent=2, sort_keys=True).encode())
+        self.fs.move(staging, remote)
+
+    def read_json(self, local: str | os.PathLike[str]) -> dict[str, Any] | None:
+        """A JSON object of the store (None if absent or unreadable)."""
+        from pyarrow.fs import FileType
+
+        remote = self.remote(local)
+        if self._info(remote).type != FileType.File:
+            return None
+        with self.fs.open_input_stream(remote) as source:
+            try:
+                payload = json.loads(source.read().decode())
+            except (UnicodeDecodeError, json.JSONDecodeError):
+                return None
+        return payload if isinstance(payload, dict) else None
 
     def fetch(self, folder: str | os.PathLike[str]) -> dict[str, Any] | None:
         """Mirror a published stage folder into the cache, each file checked; complete.json written last.
@@ -180,9 +212,19 @@ class RunsStore:
         marker = self.read_marker(folder)
         if marker is None:
             return None
+        if (marker.get("stage"), marker.get("identity")) != (folder.parent.name, folder.name):
+            raise StoreMismatchError(
+                f"{self.shown}: {self.remote(folder)}/{COMPLETE_FILE} is stage {marker.get('stage')!r} identity "
+                f"{marker.get('identity')!r}, not the folder's"
+            )
         (folder / COMPLETE_FILE).unlink(missing_ok=True)  # a half-fetched folder is never "complete"
         for relative, expected in sorted(dict(marker.get("files", {})).items()):
-            path = self.download(folder / relative)
+            try:
+                path = self.download(folder / relative)
+            except FileNotFoundError:  # expired or deleted in the store since complete.json was written
+                raise StoreMismatchError(
+                    f"{self.shown}: {self.remote(folder / relative)} is listed in its complete.json but missing"
+                ) from None
             if path.stat().st_size != expected.get("bytes") or sha256_file(path) != expected.get("sha256"):
                 path.unlink()
                 raise StoreMismatchError(
@@ -220,6 +262,13 @@ def _open(uri: str, base: str) -> RunsStore:
     return RunsStore(uri, fs, root.rstrip("/"), Path(base) / "runs" / _cache_name(uri))
 
 
+def cache_folder(runs_root: str | os.PathLike[str]) -> Path | None:
+    """This node's cache of a store runs_root (None for a path), without opening the store: opening an
+    S3 URI without ``region`` asks AWS for the bucket's region."""
+    runs_root = str(runs_root)
+    return cache_base() / "runs" / _cache_name(runs_root) if is_store_uri(runs_root) else None
+
+
 def open_store(runs_root: str | os.PathLike[str]) -> RunsStore | None:
     """The store of a runs_root URI (None for a path): opened once per process and cache folder."""
     runs_root = str(runs_root)
@@ -227,21 +276,32 @@ def open_store(runs_root: str | os.PathLike[str]) -> RunsStore | None:
 
 
 def ensure_local(path: str | os.PathLike[str], runs_root: str | os.PathLike[str]) -> str:
-    """``path`` once it exists on this node: under a store runs_root, the stage folder holding it is fetched
-    from the store into this node's cache first (a learner on another node, a stage run elsewhere)."""
+    """``path`` once its stage folder is complete on this node: under a store runs_root, a cache folder
+    without its ``complete.json`` (never here, or half-written by a task of this node) is fetched from the
+    store first, by one process of the node at a time (learners starting together wait for the first)."""
     path = str(path)
-    store = open_store(runs_root)
-    if store is None or os.path.exists(path):
+    cache = cache_folder(runs_root)
+    if cache is None:
         return path
     try:
-        relative = Path(path).resolve().relative_to(store.cache)
+        relative = Path(path).resolve().relative_to(cache)
     except ValueError:
         return path  # not a cache path: the caller's own "not found" names it
     if len(relative.parts) < 2:
         return path
-    folder = store.cache / relative.parts[0] / relative.parts[1]
-    if store.fetch(folder) is None:
-        raise StageInputError(
-            f"{path} is not on this node, and {store.remote(folder)} is not published in {store.shown}"
-        )
+    folder = cache / relative.parts[0] / relative.parts[1]
+    if (folder / COMPLETE_FILE).is_file():
+        return path
+    store = open_store(runs_root)
+    assert store is not None
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder / FETCH_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # released with the descriptor
+        if not (folder / COMPLETE_FILE).is_file() and store.fetch(folder) is None:
+            raise StageInputError(
+                f"{path} is not on this node, and {store.remote(folder)} is not published in {store.shown}"
+            )
+    finally:
+        os.close(fd)
     return path

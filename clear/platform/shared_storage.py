@@ -7,7 +7,8 @@ hours in when they cannot find the dataset or the pretrained VLA. So, once conne
 a marker into every output folder, and one zero-CPU task pinned to each alive node checks that it sees
 every marker and every input file; the first path a node does not see is a ``ConfigError`` naming the
 config key, the path and the node. Storage URIs (``s3://``, ``gs://``) are skipped: every node reaches
-them the same way. A one-node cluster (every local run) has nothing to check and starts no task.
+them the same way; so are inputs in an object-store runs_root's cache, which each node fetches itself.
+A one-node cluster (every local run) has nothing to check and starts no task.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from clear.config import ConfigError
+from clear.platform.runs_store import cache_folder
 
 MARKER_PREFIX = ".clear-shared-storage-"
 # (node id, paths) -> for each path, whether that node sees it. The default runs a task on the node.
@@ -72,8 +74,10 @@ def check_shared_storage(
             marker.write_text("written by the driver; every node must see it\n")
             markers.append(marker)
             checked[str(marker)] = key
+        # Under an object-store runs_root the inputs are cache paths that each node fetches for itself.
+        caches = [cache for cache in map(cache_folder, outputs.values()) if cache is not None]
         for key, value in (inputs or {}).items():
-            if "://" not in str(value):
+            if "://" not in str(value) and not any(Path(value).resolve().is_relative_to(c) for c in caches):
                 checked[str(value)] = key
         paths = list(checked)
         for node in nodes:

@@ -85,7 +85,7 @@ from mlflow.exceptions import MlflowException
 from clear.atomic import write_json_atomic
 from clear.config import StageInputError
 from clear.data.shards import sha256_file
-from clear.platform.runs_store import StoreMismatchError, open_store
+from clear.platform.runs_store import StoreMismatchError, open_store, scrub
 from clear.platform.tracking import PARENT_TAG, Tracker
 
 IDENTITY_LENGTH = 12  # hex digits: folder names stay short, collisions stay out of reach (48 bits)
@@ -283,7 +283,7 @@ class StageRun:
             "pid": os.getpid(),
             "host": socket.gethostname(),
             "started_unix": time.time(),
-            "argv": " ".join(sys.argv),
+            "argv": scrub(" ".join(sys.argv)),
             "mlflow_run_id": self.tracker.run_id if self._started else None,
         }
         # Written in place: the lock belongs to this file's inode, which a rename would replace.
@@ -305,8 +305,8 @@ class StageRun:
         A ``StageBusyError`` if another process holds this identity; nothing is changed then.
         """
         self._lock()
-        try:
-            return self._open(params, dict(tags or {}))
+        try:  # a store URI's secret (s3://KEY:SECRET@...) never reaches MLflow
+            return self._open(scrub(dict(params)), scrub(dict(tags or {})))
         except BaseException:
             self.close("FAILED")
             raise
@@ -337,6 +337,8 @@ class StageRun:
         tags.update(stage=self.stage, stage_identity=self.identity)
         parent = self.options.parent_run_id
         previous = _read_json(self.folder / RUN_FILE)
+        if not previous and self.store is not None:  # an attempt another node (or a wiped cache) left
+            previous = self.store.read_json(self.folder / RUN_FILE) or {}
         previous_id = previous.get("mlflow_run_id")
         if previous_id and previous.get("tracking_uri") == self.tracker.uri and self.tracker.status(previous_id):
             old_parent = self.tracker.tags(previous_id).get(PARENT_TAG)
@@ -356,36 +358,43 @@ class StageRun:
                 tags[PARENT_TAG] = parent
             self.tracker.start(self.run_name, params, {**tags, "attempts": "1"})
         self._started = True
-        write_json_atomic(
-            self.folder / RUN_FILE,
-            {
-                "mlflow_run_id": self.tracker.active_run_id,
-                "tracking_uri": self.tracker.uri,
-                "experiment": self.tracker.experiment,
-                "stage": self.stage,
-                "identity": self.identity,
-            },
-        )
+        record = {
+            "mlflow_run_id": self.tracker.active_run_id,
+            "tracking_uri": self.tracker.uri,
+            "experiment": self.tracker.experiment,
+            "stage": self.stage,
+            "identity": self.identity,
+        }
+        write_json_atomic(self.folder / RUN_FILE, record)
+        if self.store is not None:  # so a rerun on another node reopens this run and resumes its checkpoints
+            self.store.put_json(self.folder / RUN_FILE, record)
         self._write_holder()
         return None
 
     def _from_store(self, marker: dict[str, Any] | None) -> tuple[dict[str, Any] | None, str | None]:
         """An object-store runs_root: (a verified marker to reuse, or None and why to rebuild, or None and
-        None: resume or start). The cache's own copy first; else the published one, fetched and checked
-        file by file (completed on another node, or this node's cache was wiped)."""
+        None: resume or start). The store's copy is the reference: the cache's is reused only while it is
+        the same build (published again if the store lost it); otherwise the store's is fetched, file by
+        file checked (completed on another node, rebuilt there, or this node's cache was wiped)."""
         assert self.store is not None
+        published = self.store.read_marker(self.folder)
         problem = None
         if marker is not None:
             problem = verify_outputs(self.folder, marker)
-            if problem is None:
+            if problem is None and published is None:
+                self.store.publish(self.folder, marker)
                 return marker, None
+            if problem is None and published == marker:
+                return marker, None
+        if published is None:
+            return None, None if problem is None else f"outputs failed verification: {problem}"
         try:
             fetched = self.store.fetch(self.folder)
         except StoreMismatchError as error:
             return None, f"published outputs failed verification: {error}"
-        if fetched is not None:
-            return fetched, None
-        return None, None if problem is None else f"outputs failed verification: {problem}"
+        if fetched is None:  # deleted from the store since it was read
+            return None, None if problem is None else f"outputs failed verification: {problem}"
+        return fetched, None
 
     def _reuse(self, marker: Mapping[str, Any], params: Mapping[str, Any], tags: dict[str, str]) -> StageResult:
         producer = str(marker.get("mlflow_run_id", ""))
