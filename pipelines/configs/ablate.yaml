@@ -30,7 +30,10 @@ evaluate:
   route_limit: 5
 ablation:
   seeds: 3          # training seeds per arm
-  scale: 1.0        # multiplies every arm's samples: the ladder keeps its 1 : 4 : 10
+  # Multiplies every arm's samples (the ladder keeps its 1 : 4 : 10). results/reproduction.md is scale 2.0
+  # (2 h 07 min here): findings 1 (but for the longest6 CI over 5 routes) and 3 hold, 2 ties; at 1.0 (72-83
+  # min) findings 1 and 2 do not hold (results/rl_diagnosis.md has both runs per seed).
+  scale: 1.0
   action_spaces: [waypoint, control]   # at finetune.total_samples each
   # The paper's 10M / 40M / 100M points at local size, 1 : 4 : 10. Updates 8 / 16 / 40 at 8 epochs:
   # 256 / 512 / 1280 minibatch steps. The top point is runs E3 / E4 of results/rl_diagnosis.md.
