@@ -120,6 +120,10 @@ def _cache_name(uri: str) -> str:
     return f"{readable}-{hashlib.sha256(shown.encode()).hexdigest()[:10]}"
 
 
+def _cache_path(uri: str, base: Path) -> Path:
+    return base / "runs" / _cache_name(uri)
+
+
 @dataclass(frozen=True)
 class RunsStore:
     """The store behind a runs_root URI and this node's cache of it."""
@@ -143,11 +147,6 @@ class RunsStore:
 
     def _info(self, path: str) -> Any:
         return self.fs.get_file_info(path)
-
-    def exists(self, local: str | os.PathLike[str]) -> bool:
-        from pyarrow.fs import FileType
-
-        return self._info(self.remote(local)).type != FileType.NotFound
 
     def upload(self, local: str | os.PathLike[str]) -> str:
         """Copy one cached file to its place in the store (it appears there whole, at the end)."""
@@ -259,14 +258,14 @@ def _open(uri: str, base: str) -> RunsStore:
         fs, root = FileSystem.from_uri(uri)
     except (ArrowInvalid, OSError, ValueError) as error:
         raise ConfigError(f"config key 'runs_root': cannot open the store {redact(uri)!r}: {error}") from None
-    return RunsStore(uri, fs, root.rstrip("/"), Path(base) / "runs" / _cache_name(uri))
+    return RunsStore(uri, fs, root.rstrip("/"), _cache_path(uri, Path(base)))
 
 
 def cache_folder(runs_root: str | os.PathLike[str]) -> Path | None:
     """This node's cache of a store runs_root (None for a path), without opening the store: opening an
     S3 URI without ``region`` asks AWS for the bucket's region."""
     runs_root = str(runs_root)
-    return cache_base() / "runs" / _cache_name(runs_root) if is_store_uri(runs_root) else None
+    return _cache_path(runs_root, cache_base()) if is_store_uri(runs_root) else None
 
 
 def open_store(runs_root: str | os.PathLike[str]) -> RunsStore | None:

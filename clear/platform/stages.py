@@ -85,7 +85,7 @@ from mlflow.exceptions import MlflowException
 from clear.atomic import write_json_atomic
 from clear.config import StageInputError
 from clear.data.shards import sha256_file
-from clear.platform.runs_store import StoreMismatchError, open_store, scrub
+from clear.platform.runs_store import TRAIN_STORAGE, StoreMismatchError, open_store, scrub
 from clear.platform.tracking import PARENT_TAG, Tracker
 
 IDENTITY_LENGTH = 12  # hex digits: folder names stay short, collisions stay out of reach (48 bits)
@@ -525,7 +525,7 @@ class StageRun:
         folder (filesystem None: local), or in the store for an object-store runs_root."""
         if self.store is not None:
             return self.store.train_storage(self.folder)
-        return str(self.folder / "ray_train"), None
+        return str(self.folder / TRAIN_STORAGE), None
 
     def close(self, status: str = "FAILED") -> None:
         """End the MLflow run with ``status`` unless it completed or was reused; release the lock."""
