@@ -392,8 +392,10 @@ class PrepRecipe:
             step=0,
         )
         self.tracker.log_artifact(path)
-        files = [path, self.root / TOKENIZER_FILE, *(self.root / e["file"] for e in shards)]
-        self.stage.complete({"dataset": self.root}, files)
+        shard_files = [self.root / e["file"] for e in shards]
+        files = [path, self.root / TOKENIZER_FILE, *shard_files]
+        # Under a store runs_root each task uploaded its shard, checked above against the task's checksum.
+        self.stage.complete({"dataset": self.root}, files, published=shard_files if self.stage.store else ())
         return manifest
 
     def train_tokenizer(self, shards: list[dict]) -> dict:

@@ -266,7 +266,7 @@ def test_redact_hides_credentials_only():
 
 
 # -- the stages on the cluster --------------------------------------------------------------------------------
-def test_prep_and_pretrain_on_the_cluster_keep_everything_in_the_store(ray_cluster, runs_uri, tmp_path):
+def test_prep_and_pretrain_on_the_cluster_keep_everything_in_the_store(ray_cluster, runs_uri, tmp_path, monkeypatch):
     """Shards driven on the sim node, the dataset fetched back after the cache is wiped, Ray Train's
     checkpoints written to the store by the learner node, vla.pt published and reused from there."""
     from pipelines.prep import DEFAULT_CONFIG as PREP_CONFIG
@@ -276,6 +276,11 @@ def test_prep_and_pretrain_on_the_cluster_keep_everything_in_the_store(ray_clust
 
     where = [f"runs_root={runs_uri}", f"tracking.tracking_uri=sqlite:///{tmp_path / 'mlflow.db'}"]
     where.append(f"tracking.artifact_root={tmp_path / 'art'}")
+    driver_uploads: list[str] = []  # this process's: the shard tasks run in Ray workers
+    real_upload = RunsStore.upload
+    monkeypatch.setattr(
+        RunsStore, "upload", lambda self, local: driver_uploads.append(Path(local).name) or real_upload(self, local)
+    )
     prep, manifest = run_prep(
         load_config(PrepConfig, PREP_CONFIG, [*where, "num_routes=2", "max_steps_per_route=30", "routes_per_task=1"])
     )
@@ -285,6 +290,8 @@ def test_prep_and_pretrain_on_the_cluster_keep_everything_in_the_store(ray_clust
     assert "testing:testing" not in json.dumps(manifest["config"])  # the secret stays out of the dataset
     published = _objects(store, f"prep/{identity}")
     assert {e["file"] for e in manifest["shards"]} | {"manifest.json", "tokenizer.json", COMPLETE_FILE} <= published
+    assert sorted(driver_uploads) == ["manifest.json", "tokenizer.json"]  # each shard uploaded once, by its task
+    monkeypatch.setattr(RunsStore, "upload", real_upload)
 
     shutil.rmtree(store.cache)  # the pretrain driver as a node that never saw the dataset
     overrides = [*where, f"data_dir={prep.root}", "epochs=1", "batch_size=16"]

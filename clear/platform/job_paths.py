@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from clear.config import ConfigError
-from clear.platform.runs_store import check_runs_root, is_store_uri
+from clear.platform.runs_store import check_runs_root, is_store_uri, uri_scheme
 
 # Set by Ray's job supervisor on every entrypoint it starts (ray/_private/runtime_env/constants.py);
 # its metadata carries the job's submission id.
@@ -54,13 +54,8 @@ def running_as_ray_job(environ: Mapping[str, str] | None = None, cwd: str | os.P
     return ray_job_submission_id(environ) is not None or in_ray_working_dir_copy(cwd)
 
 
-def _has_scheme(value: str) -> bool:
-    # "s3://bucket/x", "gs://...", "file:///abs": a storage URI, not a local path.
-    return "://" in value
-
-
 def _is_relative_path(value: str) -> bool:
-    return not _has_scheme(value) and not os.path.isabs(value)
+    return uri_scheme(value) is None and not os.path.isabs(value)  # "s3://b/x", "file:///abs": not relative
 
 
 def relative_tracking_path(uri: str) -> str | None:

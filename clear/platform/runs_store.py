@@ -38,7 +38,7 @@ import os
 import posixpath
 import re
 import uuid
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -54,12 +54,17 @@ STORE_SCHEMES = ("s3", "gs", "gcs", "hdfs", "viewfs", "abfs", "abfss")
 CACHE_ENV = "CLEAR_CACHE_DIR"
 DEFAULT_CACHE = "/tmp/clear-cache"
 FETCH_LOCK = ".fetch.lock"  # held while one process of a node mirrors a folder; the others wait for it
-COMPLETE_FILE = "complete.json"  # the same name as clear.platform.stages.COMPLETE_FILE
+COMPLETE_FILE = "complete.json"  # a stage folder's marker: written last, so its presence means "complete"
 TRAIN_STORAGE = "ray_train"  # Ray Train's storage inside a stage folder, as under a local runs_root
 
 
 class StoreMismatchError(StageInputError):
     """A file in the store does not match the checksum its complete.json gives."""
+
+
+def file_matches(path: Path, expected: Mapping[str, Any]) -> bool:
+    """Whether ``path`` has the size and SHA-256 a complete.json lists for it (size first: it is free)."""
+    return path.stat().st_size == expected.get("bytes") and sha256_file(path) == expected.get("sha256")
 
 
 def uri_scheme(value: str) -> str | None:
@@ -171,10 +176,13 @@ class RunsStore:
         """The store's complete.json of a stage folder (None: not published)."""
         return self.read_json(Path(folder) / COMPLETE_FILE)
 
-    def publish(self, folder: str | os.PathLike[str], marker: Mapping[str, Any]) -> None:
-        """Upload the files ``marker`` lists, then the marker itself: complete.json comes last."""
+    def publish(
+        self, folder: str | os.PathLike[str], marker: Mapping[str, Any], skip: Collection[str] = frozenset()
+    ) -> None:
+        """Upload the files ``marker`` lists (but ``skip``: already there, uploaded by a task), then the marker
+        itself: complete.json comes last."""
         folder = Path(folder)
-        for relative in sorted(marker["files"]):
+        for relative in sorted(set(marker["files"]) - set(skip)):
             self.upload(folder / relative)
         self.put_json(folder / COMPLETE_FILE, marker)
 
@@ -224,7 +232,7 @@ class RunsStore:
                 raise StoreMismatchError(
                     f"{self.shown}: {self.remote(folder / relative)} is listed in its complete.json but missing"
                 ) from None
-            if path.stat().st_size != expected.get("bytes") or sha256_file(path) != expected.get("sha256"):
+            if not file_matches(path, expected):
                 path.unlink()
                 raise StoreMismatchError(
                     f"{self.shown}: {self.remote(path)} does not match the checksum in its complete.json "

@@ -85,7 +85,14 @@ from mlflow.exceptions import MlflowException
 from clear.atomic import write_json_atomic
 from clear.config import StageInputError
 from clear.data.shards import sha256_file
-from clear.platform.runs_store import TRAIN_STORAGE, StoreMismatchError, open_store, scrub
+from clear.platform.runs_store import (
+    COMPLETE_FILE,
+    TRAIN_STORAGE,
+    StoreMismatchError,
+    file_matches,
+    open_store,
+    scrub,
+)
 from clear.platform.tracking import PARENT_TAG, Tracker
 
 IDENTITY_LENGTH = 12  # hex digits: folder names stay short, collisions stay out of reach (48 bits)
@@ -93,7 +100,6 @@ IDENTITY_VERSION = 1  # bump when what goes into an identity changes, so old fol
 SHARED_KEYS = frozenset({"runs_root", "tracking", "cluster"})  # where / how a stage runs, at any depth
 LOCK_FILE = ".lock"
 RUN_FILE = "run.json"
-COMPLETE_FILE = "complete.json"
 LATEST = "latest"
 LOCK_TRIES = 5  # a peer closing orphans holds a sibling's lock for milliseconds: retry briefly first
 LOCK_RETRY_S = 0.1
@@ -183,7 +189,7 @@ def verify_outputs(folder: Path, marker: Mapping[str, Any]) -> str | None:
         path = folder / relative
         if not path.is_file():
             return f"{path} is missing"
-        if path.stat().st_size != expected.get("bytes") or sha256_file(path) != expected.get("sha256"):
+        if not file_matches(path, expected):
             return f"{path} does not match its checksum (truncated or modified)"
     for relative in outputs.values():
         if not (folder / relative).exists():
@@ -491,9 +497,12 @@ class StageRun:
         os.replace(staging, link)
 
     # -- closing ------------------------------------------------------------------------------------------
-    def complete(self, outputs: Mapping[str, Path], files: Iterable[Path] | None = None) -> StageResult:
+    def complete(
+        self, outputs: Mapping[str, Path], files: Iterable[Path] | None = None, published: Iterable[Path] = ()
+    ) -> StageResult:
         """Record the outputs (``files``: what to checksum; default the outputs that are files), end the
-        MLflow run FINISHED, point ``latest`` here. The outputs must lie inside the folder."""
+        MLflow run FINISHED, point ``latest`` here. The outputs must lie inside the folder. ``published``:
+        files a task already uploaded to the store and the caller checked, so they are not uploaded again."""
         outputs = {name: Path(path).resolve() for name, path in outputs.items()}
         files = (
             [Path(p).resolve() for p in files] if files is not None else [p for p in outputs.values() if p.is_file()]
@@ -512,7 +521,8 @@ class StageRun:
         }
         self.tracker.set_tags({f"output.{name}": str(path) for name, path in outputs.items()})
         if self.store is not None:  # before the local marker: a failed upload leaves the stage incomplete
-            self.store.publish(self.folder, marker)
+            skip = {str(Path(p).resolve().relative_to(folder)) for p in published}
+            self.store.publish(self.folder, marker, skip=skip)
         write_json_atomic(self.folder / COMPLETE_FILE, marker)
         self.tracker.end("FINISHED")
         self._started = False
