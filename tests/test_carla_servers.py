@@ -17,7 +17,6 @@ import os
 import random
 import re
 import shlex
-import shutil
 import signal
 import socket
 import subprocess
@@ -635,29 +634,3 @@ def test_tunnel_unit_runs_the_script_as_a_non_root_user():
     command_line = shlex.split(service["ExecStart"])
     assert command_line[0].endswith("/infra/carla/carla-tunnel.sh") and command_line[-1] == "%i"
     assert service["Restart"] == "always"
-
-
-def _systemd_complaints(unit: Path) -> list[str]:
-    result = subprocess.run(
-        ["systemd-analyze", "verify", "--man=no", str(unit)], capture_output=True, text=True, timeout=60
-    )
-    lines = (result.stdout + result.stderr).splitlines()
-    complaint = re.compile(r"Unknown (key|section|lvalue)|Invalid|Failed to parse|bad-setting")
-    return [line for line in lines if complaint.search(line)]
-
-
-@pytest.mark.parametrize("name", ["carla-servers.service", "carla-tunnel@.service"])
-def test_units_have_no_directive_systemd_rejects(name, tmp_path):
-    """systemd's own parser (systemd-analyze verify), where installed: no unknown or invalid directive."""
-    if not shutil.which("systemd-analyze"):
-        pytest.skip("systemd-analyze is not installed")
-    unit_name = name.replace("@.", "@carla-host-1.")  # a template is verified through an instance
-    # The control: a misspelled directive must be reported, else this systemd-analyze cannot check anything here.
-    broken = tmp_path / "broken" / unit_name
-    broken.parent.mkdir()
-    broken.write_text((CARLA_INFRA / name).read_text().replace("[Service]\n", "[Service]\nRestrt=always\n"))
-    if not _systemd_complaints(broken):
-        pytest.skip("systemd-analyze verify reports nothing here, not even a misspelled directive")
-    unit = tmp_path / unit_name
-    unit.write_text((CARLA_INFRA / name).read_text())
-    assert _systemd_complaints(unit) == []

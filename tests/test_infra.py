@@ -6,10 +6,14 @@ installed Ray's autoscaler schema and its validate_config; the KubeRay manifests
 schemas vendored in tests/data/kuberay/ (README there: version, licence).
 """
 
+import configparser
 import copy
 import json
+import re
 import shlex
-from pathlib import Path
+import shutil
+import subprocess
+from pathlib import Path, PurePosixPath
 
 import jsonschema
 import pytest
@@ -291,3 +295,67 @@ def test_command_line_check_exits_nonzero_on_a_config_that_does_not_fit(capsys):
     assert main([*config, "cluster.learner_resource=accelerator_type:H100"]) == 1
     out = capsys.readouterr().out
     assert "pretrain.learners x8 -> learner_h100: 1; 7 DO NOT FIT" in out
+
+
+# -- systemd units ------------------------------------------------------------------------------------------
+UNITS = sorted((ROOT / "infra").rglob("*.service"))
+MLFLOW_UNIT = ROOT / "infra" / "mlflow" / "mlflow-server.service"
+MLFLOW_ENV_EXAMPLE = ROOT / "infra" / "mlflow" / "mlflow.env.example"
+
+
+def _systemd_complaints(unit: Path) -> list[str]:
+    result = subprocess.run(
+        ["systemd-analyze", "verify", "--man=no", str(unit)], capture_output=True, text=True, timeout=60
+    )
+    lines = (result.stdout + result.stderr).splitlines()
+    complaint = re.compile(r"Unknown (key|section|lvalue)|Invalid|Failed to parse|bad-setting")
+    return [line for line in lines if complaint.search(line)]
+
+
+@pytest.mark.parametrize("path", UNITS, ids=lambda path: path.name)
+def test_units_have_no_directive_systemd_rejects(path, tmp_path):
+    """systemd's own parser (systemd-analyze verify), where installed: no unknown or invalid directive."""
+    if not shutil.which("systemd-analyze"):
+        pytest.skip("systemd-analyze is not installed")
+    unit_name = path.name.replace("@.", "@carla-host-1.")  # a template is verified through an instance
+    # The control: a misspelled directive must be reported, else this systemd-analyze cannot check anything here.
+    broken = tmp_path / "broken" / unit_name
+    broken.parent.mkdir()
+    broken.write_text(path.read_text().replace("[Service]\n", "[Service]\nRestrt=always\n"))
+    if not _systemd_complaints(broken):
+        pytest.skip("systemd-analyze verify reports nothing here, not even a misspelled directive")
+    unit = tmp_path / unit_name
+    unit.write_text(path.read_text())
+    assert _systemd_complaints(unit) == []
+
+
+def test_every_unit_of_infra_is_checked():
+    assert {p.name for p in UNITS} >= {"carla-servers.service", "carla-tunnel@.service", "mlflow-server.service"}
+
+
+def _hidden_by(service: configparser.SectionProxy) -> list[PurePosixPath]:
+    """The folders a unit's sandboxing hides from its process (systemd.exec: ProtectHome=, PrivateTmp=)."""
+    hidden = []
+    if service.get("ProtectHome", "no") in ("true", "yes", "tmpfs"):  # read-only keeps them readable
+        hidden += [PurePosixPath(p) for p in ("/home", "/root", "/run/user")]
+    if service.get("PrivateTmp", "no") in ("true", "yes"):
+        hidden += [PurePosixPath(p) for p in ("/tmp", "/var/tmp")]  # a private, empty one instead
+    return hidden
+
+
+def test_the_mlflow_unit_can_read_the_password_file_its_env_example_names():
+    """The database password lives in libpq's password file; the unit's sandbox must not hide it (it did:
+    ~mlflow/.pgpass under ProtectHome=true), and the URI in the example carries no password."""
+    unit = configparser.ConfigParser(strict=False, interpolation=None)
+    unit.optionxform = str  # type: ignore[assignment,method-assign]  # systemd keys are case-sensitive
+    unit.read_string(MLFLOW_UNIT.read_text())
+    settings = dict(
+        line.split("=", 1) for line in MLFLOW_ENV_EXAMPLE.read_text().splitlines() if line and not line.startswith("#")
+    )
+    passfile = PurePosixPath(settings["PGPASSFILE"])
+    assert passfile.is_absolute()
+    for folder in _hidden_by(unit["Service"]):
+        assert not passfile.is_relative_to(folder), f"{passfile} is hidden from the service by its sandbox"
+    assert _hidden_by(unit["Service"]), "the unit lost its sandbox (ProtectHome / PrivateTmp)"
+    credentials = settings["MLFLOW_BACKEND_STORE_URI"].split("://", 1)[1].split("@", 1)[0]
+    assert ":" not in credentials, "a password in MLFLOW_BACKEND_STORE_URI"

@@ -3,13 +3,16 @@ logging to it, its runs read back through the server and found in PostgreSQL's t
 
 The fixture starts its own PostgreSQL (Debian's postgresql-15 binaries: `make test` installs them where
 they are missing) in a temporary folder, as the unprivileged user ``nobody`` when the tests run as root
-(PostgreSQL refuses to run as root, and CI runs as root), on 127.0.0.1 and a free port. About 30 s.
+(PostgreSQL refuses to run as root, and CI runs as root), on 127.0.0.1 and a free port, asking every client
+for a password (scram-sha-256). The server reads it from the file ``PGPASSFILE`` names, as
+infra/mlflow/mlflow.env.example sets it up. About 30 s.
 """
 
 from __future__ import annotations
 
 import os
 import pwd
+import secrets
 import shutil
 import subprocess
 import sys
@@ -40,14 +43,16 @@ def as_pg_user() -> list[str]:
     return ["setpriv", f"--reuid={PG_USER}", f"--regid={pwd.getpwnam(PG_USER).pw_gid}", "--clear-groups", "--"]
 
 
-def pg(program: str, *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*as_pg_user(), str(PG_BIN / program), *args], capture_output=True, text=True, check=True)
+def pg(program: str, *args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    command = [*as_pg_user(), str(PG_BIN / program), *args]
+    return subprocess.run(command, capture_output=True, text=True, check=True, env=env)
 
 
 @dataclass
 class Store:
     root: Path
-    db_uri: str  # postgresql://mlflow@127.0.0.1:<port>/mlflow
+    db_uri: str  # postgresql://mlflow@127.0.0.1:<port>/mlflow: no password in it
+    passfile: Path  # libpq's password file holding it (mode 0600)
     tracking_uri: str  # http://127.0.0.1:<port> of infra/mlflow/mlflow-server.sh
     artifacts: Path
 
@@ -64,13 +69,21 @@ def store() -> Iterator[Store]:
         user = pwd.getpwnam(PG_USER)
         os.chown(root, user.pw_uid, user.pw_gid)
     data, pg_port, server, log = root / "data", free_port(), None, root / "mlflow-server.log"
+    password, passfile, pwfile = secrets.token_hex(16), root / "mlflow.pgpass", root / "initdb.pw"
+    pwfile.write_text(password + "\n")
+    passfile.write_text(f"127.0.0.1:{pg_port}:*:mlflow:{password}\n")
+    passfile.chmod(0o600)  # libpq ignores a password file others can read
+    if os.geteuid() == 0:
+        for path in (pwfile, passfile):
+            os.chown(path, user.pw_uid, user.pw_gid)
     started = False
     try:
-        pg("initdb", "-D", str(data), "-U", "mlflow", "--auth=trust", "-E", "UTF8")
+        pg("initdb", "-D", str(data), "-U", "mlflow", "--auth=scram-sha-256", f"--pwfile={pwfile}", "-E", "UTF8")
         options = f"-h 127.0.0.1 -p {pg_port} -k {root}"  # loopback only; the socket in our folder
         pg("pg_ctl", "-D", str(data), "-l", str(root / "postgres.log"), "-w", "-o", options, "start")
         started = True
-        pg("createdb", "-h", "127.0.0.1", "-p", str(pg_port), "-U", "mlflow", "mlflow")
+        with_password = {**os.environ, "PGPASSFILE": str(passfile)}
+        pg("createdb", "-h", "127.0.0.1", "-p", str(pg_port), "-U", "mlflow", "mlflow", env=with_password)
         db_uri = f"postgresql://mlflow@127.0.0.1:{pg_port}/mlflow"
         artifacts, port = root / "artifacts", free_port()
         env = server_env(
@@ -79,6 +92,7 @@ def store() -> Iterator[Store]:
             MLFLOW_HOST="127.0.0.1",
             MLFLOW_PORT=str(port),
             MLFLOW_WORKERS="1",
+            PGPASSFILE=str(passfile),
         )
         with log.open("w") as out:
             server = subprocess.Popen(
@@ -86,7 +100,7 @@ def store() -> Iterator[Store]:
             )
         tracking_uri = f"http://127.0.0.1:{port}"
         wait_http(f"{tracking_uri}/health", server, log, "the MLflow server on PostgreSQL", timeout=120)
-        yield Store(root, db_uri, tracking_uri, artifacts)
+        yield Store(root, db_uri, passfile, tracking_uri, artifacts)
     finally:
         stop_group(server)
         if started:
@@ -129,7 +143,9 @@ def test_the_runs_are_rows_of_postgresql(prep_run, store):
     import psycopg  # the driver SQLAlchemy 2.1 gives the server for postgresql:// URIs
 
     _, run = prep_run
-    with psycopg.connect(store.db_uri) as connection, connection.cursor() as cursor:
+    with pytest.raises(psycopg.OperationalError, match="password"):  # the control: it does ask for one
+        psycopg.connect(store.db_uri, passfile=os.devnull).close()
+    with psycopg.connect(store.db_uri, passfile=str(store.passfile)) as connection, connection.cursor() as cursor:
         cursor.execute("SELECT status, name FROM runs WHERE run_uuid = %s", (run.info.run_id,))
         assert cursor.fetchone() == ("FINISHED", run.info.run_name)
         cursor.execute("SELECT count(*) FROM params WHERE run_uuid = %s", (run.info.run_id,))

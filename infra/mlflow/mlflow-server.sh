@@ -3,7 +3,7 @@
 # listening on a private interface only. Used by mlflow-server.service and by tests/test_mlflow_postgres.py.
 #
 #   MLFLOW_BACKEND_STORE_URI      postgresql://mlflow@db-host:5432/mlflow (required; the password, if any,
-#                                 from ~/.pgpass or PGPASSWORD, never in this URI on a shared host)
+#                                 from the file PGPASSFILE names, never in this URI on a shared host)
 #   MLFLOW_ARTIFACTS_DESTINATION  a shared folder (NFS) or s3://bucket/prefix (required)
 #   MLFLOW_HOST                   the private address to bind (default 127.0.0.1; 0.0.0.0 / :: are refused)
 #   MLFLOW_PORT                   default 5000
