@@ -32,6 +32,7 @@ from clear.platform.resource_fit import (
     launcher_cluster,
     load_cluster,
     pipeline_demands,
+    prep_demands,
     pretrain_demands,
 )
 from pipelines.finetune import FinetuneConfig
@@ -295,6 +296,42 @@ def test_command_line_check_exits_nonzero_on_a_config_that_does_not_fit(capsys):
     assert main([*config, "cluster.learner_resource=accelerator_type:H100"]) == 1
     out = capsys.readouterr().out
     assert "pretrain.learners x8 -> learner_h100: 1; 7 DO NOT FIT" in out
+
+
+CARLA_ROUTES = """<routes>
+  <route id="0" town="Town12"><waypoint x="0" y="0" z="0"/><waypoint x="120" y="0" z="0"/></route>
+  <route id="1" town="Town12"><waypoint x="0" y="0" z="0"/><waypoint x="60" y="0" z="0"/></route>
+</routes>"""
+
+
+@pytest.mark.parametrize("cluster_file", CLUSTER_FILES, ids=lambda p: p.name)
+def test_on_carla_every_env_a_node_can_hold_needs_a_server_there(cluster_file, tmp_path):
+    """A simulator node that Ray can give 8 two-env actors must run 16 CARLA servers (env.carla.servers_per_host),
+    else the envs past the first find no free server and fail; prep's tasks (one env each) run 8 at a time."""
+    routes = tmp_path / "routes.xml"
+    routes.write_text(CARLA_ROUTES)
+    carla = ["env.backend=carla", f"env.carla.route_files.train={routes}"]
+    cluster = load_cluster(cluster_file)
+    sim_node = cluster.workers[0].name
+
+    def finetune(servers: int):
+        config = load_config(FinetuneConfig, FINETUNE_PAPER, [*carla, f"env.carla.servers_per_host={servers}"])
+        return check_fit("finetune", finetune_demands(config), cluster)
+
+    def prep(servers: int):
+        config = load_config(PrepConfig, PREP_PAPER, [*carla, f"env.carla.servers_per_host={servers}", "num_routes=2"])
+        return check_fit("prep", prep_demands(config), cluster)
+
+    short = finetune(15)
+    assert not short.ok and not short.unplaced, short.describe()  # every actor has a node, not every env a server
+    reason = short.short_of_servers["finetune.simulators"]
+    assert f"a {sim_node} node can hold 8 of them x 2 CARLA envs = 16, but env.carla.servers_per_host is 15" in reason
+    assert "TOO FEW CARLA SERVERS" in short.describe()
+    assert finetune(16).ok, finetune(16).describe()
+    assert not prep(7).ok and "8 of them x 1 CARLA envs = 8" in prep(7).short_of_servers["prep.drive_shard"]
+    assert prep(8).ok
+    # On highway-env nothing counts servers, whatever servers_per_host says.
+    assert check_fit("finetune", finetune_demands(load_config(FinetuneConfig, FINETUNE_PAPER, [])), cluster).ok
 
 
 # -- systemd units ------------------------------------------------------------------------------------------

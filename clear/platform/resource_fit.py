@@ -6,7 +6,9 @@ that hangs after the GPUs are rented. This module computes every bundle a stage 
 the code requests it (``SimulatorPool``, ``fit_learner_group``, prep's shard tasks), and packs each
 stage's bundles onto the node types of a cluster file: a Ray cluster launcher YAML
 (``available_node_types`` x ``max_workers``) or a KubeRay ``RayCluster`` (worker groups x
-``maxReplicas``). What does not fit is reported by name, with the resource that runs out.
+``maxReplicas``). What does not fit is reported by name, with the resource that runs out. On CARLA
+(``env.backend: carla``) each env holds one CARLA server of its node, so a node that can take more envs
+than ``env.carla.servers_per_host`` is reported too.
 
 Stages run one after another (each releases its actors before the next starts), so each stage is
 checked on its own; within a stage every bundle must fit at once (finetune's simulators and learners
@@ -47,6 +49,11 @@ class Demand:
     name: str  # the config section that asks for them, e.g. "finetune.simulators"
     bundle: Mapping[str, float]  # what each one requests: {"CPU": 2, "GPU": 1, "accelerator_type:V100": 0.001}
     count: int
+    # On CARLA (env.backend: carla): the envs each bundle drives, each holding one server of its node, and
+    # the servers the supervisor runs per node (env.carla.servers_per_host). 0: not on CARLA.
+    carla_envs_per_bundle: int = 0
+    carla_servers_per_node: int = 0
+    queued: bool = False  # tasks, not actors: ``count`` is what must fit, but as many run as the nodes hold
 
 
 @dataclass(frozen=True)
@@ -78,10 +85,11 @@ class FitReport:
     placed: dict[str, Counter[str]] = field(default_factory=dict)  # demand -> node type -> bundles
     unplaced: dict[str, int] = field(default_factory=dict)  # demand -> bundles that found no node
     reasons: dict[str, str] = field(default_factory=dict)  # demand -> why (for each unplaced demand)
+    short_of_servers: dict[str, str] = field(default_factory=dict)  # demand -> a node with too few CARLA servers
 
     @property
     def ok(self) -> bool:
-        return not self.unplaced
+        return not self.unplaced and not self.short_of_servers
 
     def describe(self) -> str:
         lines = []
@@ -89,6 +97,8 @@ class FitReport:
             spread = ", ".join(f"{node}: {n}" for node, n in sorted(where.items())) or "nowhere"
             missing = self.unplaced.get(name, 0)
             verdict = f"{missing} DO NOT FIT: {self.reasons[name]}" if missing else "fits"
+            if name in self.short_of_servers:
+                verdict += f"; TOO FEW CARLA SERVERS: {self.short_of_servers[name]}"
             lines.append(f"{self.stage}: {name} x{sum(where.values()) + missing} -> {spread}; {verdict}")
         return "\n".join(lines)
 
@@ -100,14 +110,21 @@ def _bundle(**amounts: float) -> dict[str, float]:
     return {name: float(value) for name, value in amounts.items() if value}  # Ray ignores 0 requests
 
 
-def simulator_demand(name: str, pool: Any, simulator_resource: str) -> Demand | None:
-    """The actors of a ``SimPoolConfig`` as ``SimulatorPool.__init__`` requests them (None: in-process pool)."""
+def _carla_servers(env: Any) -> int:
+    """The CARLA servers per node a ``DriveEnvConfig`` expects (0: not on CARLA)."""
+    return env.carla.servers_per_host if env is not None and env.backend == "carla" else 0
+
+
+def simulator_demand(name: str, pool: Any, simulator_resource: str, env: Any = None) -> Demand | None:
+    """The actors of a ``SimPoolConfig`` as ``SimulatorPool.__init__`` requests them (None: in-process pool);
+    ``env``, the stage's ``DriveEnvConfig``, tells whether each of an actor's envs needs a CARLA server."""
     if pool.backend != "ray":
         return None  # backend=local steps the envs in the caller's process: nothing to place
     bundle = _bundle(CPU=pool.num_cpus_per_actor, GPU=pool.num_gpus_per_actor)
     if pool.simulator_resource_per_actor:  # 0 means "no pinning" there too
         bundle[simulator_resource] = float(pool.simulator_resource_per_actor)
-    return Demand(name, bundle, pool.num_actors)
+    servers = _carla_servers(env)
+    return Demand(name, bundle, pool.num_actors, pool.envs_per_actor if servers else 0, servers)
 
 
 def learner_demand(name: str, num_workers: int, use_gpu: bool, cpus_per_worker: float, learner_resource: str) -> Demand:
@@ -128,7 +145,9 @@ def finetune_demands(config: Any, prefix: str = "finetune") -> list[Demand]:
             config.cluster.learner_resource,
         )
     ]
-    simulators = simulator_demand(f"{prefix}.simulators", config.simulators, config.cluster.simulator_resource)
+    simulators = simulator_demand(
+        f"{prefix}.simulators", config.simulators, config.cluster.simulator_resource, config.env
+    )
     return demands + ([simulators] if simulators else [])
 
 
@@ -148,12 +167,16 @@ def pretrain_demands(config: Any, prefix: str = "pretrain") -> list[Demand]:
 def prep_demands(config: Any, prefix: str = "prep") -> list[Demand]:
     """Prep's expert-driving tasks: ``drive_shard`` asks for 1 CPU (a task's default) and 1 of its tag
     (``PrepConfig.shard_resource``). Tasks queue, so one that fits is enough for the stage to finish."""
-    return [Demand(f"{prefix}.drive_shard", {"CPU": 1.0, config.shard_resource: 1.0}, 1)]
+    servers = _carla_servers(config.env)  # a task drives one env: one server of its node while it runs
+    bundle = {"CPU": 1.0, config.shard_resource: 1.0}
+    return [Demand(f"{prefix}.drive_shard", bundle, 1, 1 if servers else 0, servers, queued=True)]
 
 
 def evaluate_demands(config: Any, prefix: str = "evaluate") -> list[Demand]:
     """Evaluate's simulator pool (its policies run in the driver)."""
-    simulators = simulator_demand(f"{prefix}.simulators", config.simulators, config.cluster.simulator_resource)
+    simulators = simulator_demand(
+        f"{prefix}.simulators", config.simulators, config.cluster.simulator_resource, config.env
+    )
     return [simulators] if simulators else []
 
 
@@ -316,7 +339,36 @@ def check_fit(stage: str, demands: Sequence[Demand], cluster: Cluster) -> FitRep
     for demand in demands:
         if demand.name in report.unplaced:
             report.reasons[demand.name] = _why(demand, cluster)
+        shortage = _carla_shortage(demand, report.placed[demand.name], cluster)
+        if shortage:
+            report.short_of_servers[demand.name] = shortage
     return report
+
+
+def _carla_shortage(demand: Demand, placed: Counter[str], cluster: Cluster) -> str | None:
+    """Why a node the demand lands on may run more CARLA envs than it has servers (None: it cannot).
+
+    Ray packs bundles onto a node until one of its resources runs out, so a node can end up with as many
+    of them as its resources allow: each of their envs then claims a server of that node, and one that
+    finds none fails (clear/envs/carla/server_slots.py). Checked per node type, for the most a node holds."""
+    if not demand.carla_envs_per_bundle:
+        return None
+    need = _units(demand.bundle)
+    for node_type in cluster.node_types:
+        if not placed.get(node_type.name):
+            continue
+        offered = _units(node_type.resources)
+        most = min((offered[name] // amount for name, amount in need.items() if amount), default=demand.count)
+        held = most if demand.queued else min(most, demand.count)
+        envs = held * demand.carla_envs_per_bundle
+        if envs > demand.carla_servers_per_node:
+            return (
+                f"a {node_type.name} node can hold {held} of them x "
+                f"{demand.carla_envs_per_bundle} CARLA envs = {envs}, but env.carla.servers_per_host is "
+                f"{demand.carla_servers_per_node}: run {envs} servers per node (the supervisor's GPUs x "
+                "--servers-per-gpu) and set it to that, or ask for more resources per bundle"
+            )
+    return None
 
 
 def _why(demand: Demand, cluster: Cluster) -> str:

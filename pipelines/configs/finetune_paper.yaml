@@ -1,5 +1,5 @@
 # Stage finetune at paper scale ("Heterogeneous Finetuning Pipeline"): 64 simulators, two per V100
-# (0.5 of the V100 tag each), 8 H100 learners (8 simulators each, in 2 alternating groups of 4),
+# (32 actors, one V100 and both its servers each), 8 H100 learners (8 simulators each, in 2 alternating groups of 4),
 # DD-PPO with total / mini batch 16384 / 4096 over 100M samples.
 # Submit: ray job submit --working-dir . -- python pipelines/finetune.py --config pipelines/configs/finetune_paper.yaml
 # Scaling ladder: add scaling_point=10M (1024 / 256) or scaling_point=40M (4096 / 1024).
