@@ -222,6 +222,7 @@ class FakeWorld:
         self.actors: list[Actor] = []
         self.tm_ports: set[int] = set()
         self.collisions: dict[int, tuple[str, int]] = {}
+        self.invasions: dict[int, tuple[str, ...]] = {}  # frame -> the lane-marking type names crossed
         self.traffic_lights: list[TrafficLight] = []
 
     def add_traffic_light(self, x: float, junction: tuple[float, float], state: str = "Red") -> TrafficLight:
@@ -271,6 +272,10 @@ class FakeWorld:
     def collide_at(self, frame: int, type_id: str, actor_id: int) -> None:
         self.collisions[frame] = (type_id, actor_id)
 
+    def invade_at(self, frame: int, *marking_types: str) -> None:
+        """A LaneInvasionEvent at ``frame`` crossing markings of these ``carla.LaneMarkingType`` names."""
+        self.invasions[frame] = marking_types
+
     def tick(self, timeout: float | None = None) -> int:
         if self.server.tick_timeout_at == self.frame + 1:
             raise RuntimeError("time-out of 10000ms while waiting for the simulator, make sure it is up")
@@ -289,6 +294,9 @@ class FakeWorld:
                 sensor.callback(
                     SimpleNamespace(frame=self.frame, other_actor=SimpleNamespace(id=actor_id, type_id=type_id))
                 )
+            elif sensor.type_id == "sensor.other.lane_invasion" and self.frame in self.invasions:
+                markings = [SimpleNamespace(type=SimpleNamespace(name=n)) for n in self.invasions[self.frame]]
+                sensor.callback(SimpleNamespace(frame=self.frame, crossed_lane_markings=markings))
         return self.frame
 
 

@@ -197,6 +197,27 @@ def test_the_leaderboard_counts_a_stop_sign_and_training_ends_on_it(tmp_path):
             assert metrics["driving_score"] == pytest.approx(100.0 * 0.8 * metrics["min_speed_factor"])
 
 
+def test_lane_invasion_events_are_reported_per_step_and_count_toward_no_infraction(tmp_path):
+    """The Leaderboard judges lanes from the map (OutsideRouteLanesTest), not from lane-invasion events: a
+    curb crossed while the ego's centre stays on its lane is a per-step hint, not an infraction."""
+    env, server = make(tmp_path, protocol="leaderboard")
+    env.reset(seed=0, options={"route_id": 0})
+    crossing = server.world.frame + 10  # inside the 3rd policy step (4 ticks per step)
+    server.world.invade_at(crossing, "Curb")
+    server.world.invade_at(crossing + 8, "Broken")  # a lane line, not the road's edge
+    flags = []
+    while True:
+        *_, terminated, truncated, info = env.step(CRUISE)
+        flags.append(info["crossed_road_edge"])
+        if terminated or truncated:
+            break
+    assert flags[:4] == [False, False, True, False] and sum(flags) == 1
+    metrics = info["episode_metrics"]
+    assert metrics["termination"] == "route_completed" and metrics["success"]
+    assert not any(metrics["infractions"].values())
+    assert metrics["driving_score"] == pytest.approx(100.0 * metrics["min_speed_factor"])
+
+
 def test_leaving_the_road_ends_a_training_episode_as_a_layout_collision(tmp_path):
     env, _ = make(tmp_path, protocol="train", action_space="control")
     env.reset(seed=0, options={"route_id": 0})
