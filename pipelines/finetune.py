@@ -562,6 +562,7 @@ class FinetuneRecipe:
         self.board = None
         self.tracker = Tracker(config.tracking)
         self.vla_extra: dict = {}
+        self.vla_base_weights: str | None = None  # the VLA config's pretrained_path: learners load it too
         self.identity = ""
         self.stage: StageRun | None = None
         self.cached: StageResult | None = None
@@ -582,6 +583,7 @@ class FinetuneRecipe:
                 f"{image} images, the env renders {[cfg.env.image_height, cfg.env.image_width]}"
             )
         self.vla_extra = payload["extra"]
+        self.vla_base_weights = payload["config"].get("pretrained_path")
         # phi's waypoint spacing is the VLA's own label setting; a disagreeing policy.* fails here, before work.
         cfg.policy = resolve_policy_config(cfg.policy, payload["config"], cfg.pretrain_checkpoint)
         self.identity = stage_identity(
@@ -598,6 +600,14 @@ class FinetuneRecipe:
     @property
     def result(self) -> StageResult | None:
         return self.stage.result if self.stage is not None else None
+
+    def learner_inputs(self) -> dict[str, str]:
+        """What every learner reads, by config key: the VLA checkpoint and, for a LoRA one, the base
+        weights its config names (``identify`` reads them from the checkpoint)."""
+        inputs = {"pretrain_checkpoint": self.config.pretrain_checkpoint}
+        if self.vla_base_weights:
+            inputs["pretrain_checkpoint's model.pretrained_path"] = self.vla_base_weights
+        return inputs
 
     def setup(self) -> None:
         cfg = self.config
@@ -618,7 +628,7 @@ class FinetuneRecipe:
             return
         self.owns_ray = connect(cfg.cluster)
         # Learners on other nodes load the VLA and write Ray Train checkpoints under the stage folder.
-        check_shared_storage({"runs_root": cfg.runs_root}, {"pretrain_checkpoint": cfg.pretrain_checkpoint})
+        check_shared_storage({"runs_root": cfg.runs_root}, self.learner_inputs())
         if cfg.num_learners > 1 and cfg.preemption.enabled:
             from clear.platform.preemption import start_rollout_board
 

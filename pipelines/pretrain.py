@@ -432,7 +432,14 @@ class PretrainRecipe:
         if self.cached is None:
             self.owns_ray = connect(self.config.cluster)
             # Learners on other nodes read the dataset and write checkpoints under the stage folder.
-            check_shared_storage({"runs_root": self.config.runs_root}, {"data_dir": self.config.data_dir})
+            check_shared_storage({"runs_root": self.config.runs_root}, self.learner_inputs())
+
+    def learner_inputs(self) -> dict[str, str]:
+        """What every learner reads, by config key: the dataset and the base weights (InternVL3-1B)."""
+        inputs = {"data_dir": self.config.data_dir}
+        if self.config.model.pretrained_path:
+            inputs["model.pretrained_path"] = self.config.model.pretrained_path
+        return inputs
 
     def train(self):
         cfg = self.config

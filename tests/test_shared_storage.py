@@ -81,3 +81,43 @@ def test_on_a_real_multi_node_cluster_each_node_runs_the_check(ray_cluster, tmp_
     nodes = {ray_cluster.head_node_id, ray_cluster.sim_node_id, ray_cluster.learner_node_id}
     assert set(checked) == nodes == {node["NodeID"] for node in ray.nodes() if node["Alive"]}
     assert list((tmp_path / "runs").iterdir()) == []  # the marker is gone
+
+
+def test_the_base_weights_are_an_input_every_learner_must_see(tmp_path):
+    """A real-scale VLA is LoRA on InternVL3-1B: pretrain's learners read model.pretrained_path, and
+    finetune's learners read the path its checkpoint's config names, so both are probed with the dataset."""
+    import torch
+
+    from clear.config import load_config
+    from clear.models.synthetic import save_tiny_random_vla
+    from pipelines.finetune import DEFAULT_CONFIG as FINETUNE_CONFIG
+    from pipelines.finetune import FinetuneConfig, FinetuneRecipe
+    from pipelines.pretrain import DEFAULT_CONFIG as PRETRAIN_CONFIG
+    from pipelines.pretrain import PretrainConfig, PretrainRecipe
+
+    base = tmp_path / "models" / "InternVL3-1B"
+    data = str(tmp_path / "dataset")
+    plain = PretrainRecipe(load_config(PretrainConfig, PRETRAIN_CONFIG, [f"data_dir={data}"]))
+    assert plain.learner_inputs() == {"data_dir": data}
+    lora = PretrainRecipe(
+        load_config(PretrainConfig, PRETRAIN_CONFIG, [f"data_dir={data}", f"model.pretrained_path={base}"])
+    )
+    assert lora.learner_inputs() == {"data_dir": data, "model.pretrained_path": str(base)}
+
+    checkpoint = save_tiny_random_vla(tmp_path / "vla.pt", extra={"dataset_hash": "test"})
+    where = [f"pretrain_checkpoint={checkpoint}", f"runs_root={tmp_path / 'runs'}"]
+    recipe = FinetuneRecipe(load_config(FinetuneConfig, FINETUNE_CONFIG, where))
+    recipe.identify()
+    assert recipe.learner_inputs() == {"pretrain_checkpoint": str(checkpoint)}  # full weights: nothing else
+    payload = torch.load(checkpoint, weights_only=True)
+    payload["config"]["pretrained_path"] = str(base)  # as pretrain writes a LoRA checkpoint of a real base
+    torch.save(payload, checkpoint)
+    recipe = FinetuneRecipe(load_config(FinetuneConfig, FINETUNE_CONFIG, where))
+    recipe.identify()
+    inputs = recipe.learner_inputs()
+    assert inputs["pretrain_checkpoint's model.pretrained_path"] == str(base)
+
+    with pytest.raises(ConfigError, match=r"config key 'pretrain_checkpoint's model.pretrained_path'.*10\.0\.0\.7"):
+        check_shared_storage(
+            {"runs_root": str(tmp_path / "runs")}, inputs, nodes=NODES, probe=blind("b" * 56, "InternVL3")
+        )

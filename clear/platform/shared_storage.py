@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from clear.config import ConfigError
-from clear.platform.runs_store import cache_folder
+from clear.platform.runs_store import cache_folder, uri_scheme
 
 MARKER_PREFIX = ".clear-shared-storage-"
 # (node id, paths) -> for each path, whether that node sees it. The default runs a task on the node.
@@ -66,7 +66,7 @@ def check_shared_storage(
     markers: list[Path] = []
     try:
         for key, value in outputs.items():
-            if "://" in str(value):
+            if uri_scheme(str(value)) is not None:
                 continue
             folder = Path(value)
             folder.mkdir(parents=True, exist_ok=True)
@@ -77,7 +77,7 @@ def check_shared_storage(
         # Under an object-store runs_root the inputs are cache paths that each node fetches for itself.
         caches = [cache for cache in map(cache_folder, outputs.values()) if cache is not None]
         for key, value in (inputs or {}).items():
-            if "://" not in str(value) and not any(Path(value).resolve().is_relative_to(c) for c in caches):
+            if uri_scheme(str(value)) is None and not any(Path(value).resolve().is_relative_to(c) for c in caches):
                 checked[str(value)] = key
         paths = list(checked)
         for node in nodes:
