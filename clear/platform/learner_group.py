@@ -25,6 +25,12 @@ def check_retention(keep_checkpoints: int | None) -> None:
         )
 
 
+def learner_resources(cpus_per_worker: float, learner_resource: str) -> dict[str, float]:
+    """Each Ray Train worker's ``resources_per_worker`` (``use_gpu`` adds 1 GPU to it); also what
+    ``clear.platform.resource_fit`` packs onto a cluster's nodes, so the two cannot drift apart."""
+    return {"CPU": cpus_per_worker, learner_resource: 1}
+
+
 def fit_learner_group(
     train_loop: Callable[[dict], None],
     loop_config: dict,
@@ -52,7 +58,9 @@ def fit_learner_group(
         train_loop,
         train_loop_config=loop_config,
         scaling_config=ScalingConfig(
-            num_workers=num_workers, use_gpu=use_gpu, resources_per_worker={"CPU": cpus_per_worker, learner_resource: 1}
+            num_workers=num_workers,
+            use_gpu=use_gpu,
+            resources_per_worker=learner_resources(cpus_per_worker, learner_resource),
         ),
         run_config=RunConfig(
             name=run_name,

@@ -2,8 +2,9 @@
 
 Why: Ray never rejects a request that no node can satisfy; the actor or placement group just stays
 pending (at best with an autoscaler warning), so a config that cannot be scheduled shows up as a job
-that hangs after the GPUs are rented. This module computes every bundle a stage requests, exactly as
-the code requests it (``SimulatorPool``, ``fit_learner_group``, prep's shard tasks), and packs each
+that hangs after the GPUs are rented. This module computes every bundle a stage requests, with the
+functions the code requests it with (``sim_pool.actor_resources``, ``learner_group.learner_resources``;
+prep's shard tasks ask for 1 CPU and 1 of ``PrepConfig.shard_resource``), and packs each
 stage's bundles onto the node types of a cluster file: a Ray cluster launcher YAML
 (``available_node_types`` x ``max_workers``) or a KubeRay ``RayCluster`` (worker groups x
 ``maxReplicas``). What does not fit is reported by name, with the resource that runs out. On CARLA
@@ -118,20 +119,23 @@ def _carla_servers(env: Any) -> int:
 def simulator_demand(name: str, pool: Any, simulator_resource: str, env: Any = None) -> Demand | None:
     """The actors of a ``SimPoolConfig`` as ``SimulatorPool.__init__`` requests them (None: in-process pool);
     ``env``, the stage's ``DriveEnvConfig``, tells whether each of an actor's envs needs a CARLA server."""
+    from clear.platform.sim_pool import actor_resources
+
     if pool.backend != "ray":
         return None  # backend=local steps the envs in the caller's process: nothing to place
-    bundle = _bundle(CPU=pool.num_cpus_per_actor, GPU=pool.num_gpus_per_actor)
-    if pool.simulator_resource_per_actor:  # 0 means "no pinning" there too
-        bundle[simulator_resource] = float(pool.simulator_resource_per_actor)
+    asked = actor_resources(pool, simulator_resource)
+    bundle = _bundle(CPU=asked["num_cpus"], GPU=asked["num_gpus"], **asked["resources"])
     servers = _carla_servers(env)
     return Demand(name, bundle, pool.num_actors, pool.envs_per_actor if servers else 0, servers)
 
 
 def learner_demand(name: str, num_workers: int, use_gpu: bool, cpus_per_worker: float, learner_resource: str) -> Demand:
     """Ray Train workers as ``fit_learner_group`` requests them: {CPU, learner tag: 1} (+ 1 GPU with use_gpu)."""
-    bundle = _bundle(CPU=cpus_per_worker, GPU=1 if use_gpu else 0)
-    bundle[learner_resource] = 1.0
-    return Demand(name, bundle, num_workers)
+    from clear.platform.learner_group import learner_resources
+
+    return Demand(
+        name, _bundle(**learner_resources(cpus_per_worker, learner_resource), GPU=1 if use_gpu else 0), num_workers
+    )
 
 
 def finetune_demands(config: Any, prefix: str = "finetune") -> list[Demand]:

@@ -116,6 +116,13 @@ class SimPoolConfig:
             raise ConfigError(f"config key 'backend': {self.backend!r} is not one of {', '.join(BACKENDS)}")
 
 
+def actor_resources(config: SimPoolConfig, simulator_resource: str) -> dict[str, Any]:
+    """What each simulator actor asks Ray for (``num_cpus``, ``num_gpus``, custom ``resources``); also
+    what ``clear.platform.resource_fit`` packs onto a cluster's nodes, so the two cannot drift apart."""
+    pinned = {simulator_resource: config.simulator_resource_per_actor} if config.simulator_resource_per_actor else {}
+    return {"resources": pinned, "num_cpus": config.num_cpus_per_actor, "num_gpus": config.num_gpus_per_actor}
+
+
 class SimulatorPool(ActorRecovery):
     """``num_actors`` simulator actors x ``envs_per_actor`` envs, stepped in parallel with crash recovery.
 
@@ -138,13 +145,8 @@ class SimulatorPool(ActorRecovery):
         super().__init__(config.num_actors, config.envs_per_actor, config.groups_per_actor)
         self.config = config
         self.simulator_resource = simulator_resource
-        resources = {simulator_resource: config.simulator_resource_per_actor}
-        if config.simulator_resource_per_actor == 0:
-            resources = {}  # no pinning requested
         actor_class = SimulatorActor.options(
-            resources=resources,
-            num_cpus=config.num_cpus_per_actor,
-            num_gpus=config.num_gpus_per_actor,
+            **actor_resources(config, simulator_resource),
             max_restarts=config.max_restarts,
             max_task_retries=0,  # a step must never be silently replayed on a restarted simulator
             # parallel_envs: the groups' calls run concurrently (each touches only its own envs).
