@@ -27,13 +27,11 @@ VARIANTS = {
     "sim 20 Hz (4 frames/step)": {"simulation_frequency": 20},
     "camera 256x128": {"image_width": 256, "image_height": 128, "pixels_per_metre": 4.0},
     "camera 64x32": {"image_width": 64, "image_height": 32, "pixels_per_metre": 1.0},
-    "traffic x0.5": {"traffic_density_scale": 0.5},
-    "traffic x2 (max 48 vehicles)": {"traffic_density_scale": 2.0, "max_vehicles": 48},
-    "no traffic": {"traffic_density_scale": 0.0},
+    "traffic x0.5": {"highway": {"traffic_density_scale": 0.5}},
+    "traffic x2 (max 48 vehicles)": {"highway": {"traffic_density_scale": 2.0, "max_vehicles": 48}},
+    "no traffic": {"highway": {"traffic_density_scale": 0.0}},
     "traffic window +-250 m (max 48)": {
-        "traffic_window_ahead": 250.0,
-        "traffic_window_behind": 250.0,
-        "max_vehicles": 48,
+        "highway": {"traffic_window_ahead": 250.0, "traffic_window_behind": 250.0, "max_vehicles": 48}
     },
 }
 

@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> dict:
                 "policy_frequency": defaults.policy_frequency,
                 "frames_per_step": defaults.simulation_frequency // defaults.policy_frequency,
                 "action_space": defaults.action_space,
-                "max_vehicles": defaults.max_vehicles,
+                "max_vehicles": defaults.highway.max_vehicles,
             },
             "pool_env": {"suite": env_config.suite, "route_id": env_config.route_id},
             "raw_suites": list(args.suites),

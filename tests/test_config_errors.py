@@ -29,7 +29,7 @@ from clear.config import (
 from clear.envs.carla.connection import CarlaConnectionConfig
 from clear.envs.carla.env import CarlaBackendConfig
 from clear.envs.controller import ControllerConfig
-from clear.envs.drive_env import DriveEnvConfig
+from clear.envs.drive_env import DriveEnvConfig, HighwayBackendConfig
 from clear.envs.labels import LabelConfig
 from clear.envs.reward import RewardConfig
 from clear.eval.validation import ValidationConfig
@@ -85,6 +85,7 @@ BAD_VALUE: dict[type, tuple[str, str]] = {
     VideoConfig: ("scale", "0"),
     AblationConfig: ("seeds", "0"),
     CarlaBackendConfig: ("servers_per_host", "0"),
+    HighwayBackendConfig: ("max_vehicles", "-1"),
     CarlaConnectionConfig: ("retries", "-1"),
     RewardConfig: ("progress", "metres"),
 }

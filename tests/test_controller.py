@@ -15,7 +15,7 @@ def test_frame_conversions_round_trip_and_signs():
 
 
 def _env():
-    env = make_env(suite="bench2drive", route_id=40, traffic_density_scale=0.0)  # straight, empty road
+    env = make_env(suite="bench2drive", route_id=40, highway={"traffic_density_scale": 0.0})  # straight, empty road
     env.reset(seed=0)
     return env
 

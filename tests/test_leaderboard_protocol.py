@@ -87,7 +87,9 @@ def test_collision_log_follows_lb20_deduplication():
 
 
 def _no_traffic(route_id: int, protocol: str, **kw):
-    return make_env(suite="bench2drive", route_id=route_id, traffic_density_scale=0.0, protocol=protocol, **kw)
+    return make_env(
+        suite="bench2drive", route_id=route_id, highway={"traffic_density_scale": 0.0}, protocol=protocol, **kw
+    )
 
 
 def _park(env, ahead: float, lateral: float = 0.0) -> Vehicle:

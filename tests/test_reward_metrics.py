@@ -43,7 +43,7 @@ def test_comfort_bounds_detect_a_hard_brake():
 
 
 def _no_traffic_env(route_id, **kw):
-    return make_env(suite="bench2drive", route_id=route_id, traffic_density_scale=0.0, **kw)
+    return make_env(suite="bench2drive", route_id=route_id, highway={"traffic_density_scale": 0.0}, **kw)
 
 
 def _drive(env, action_fn, max_steps=3000):

@@ -57,8 +57,30 @@ SIGN_PASSED_MARGIN = 8.0  # m past the sign's zone: Bench2Drive's "+ 8 waypoints
 
 
 @dataclass
+class HighwayBackendConfig:
+    """highway-env's own knobs (``backend: highway``): its background traffic, off-road and off-route rules. The
+    rest of ``DriveEnvConfig`` is the driving task, the same on every backend (CARLA's knobs: ``carla``)."""
+
+    traffic_window_behind: float = 60.0  # background traffic lives in [ego - behind, ego + ahead] [m]
+    traffic_window_ahead: float = 160.0
+    traffic_density_scale: float = 1.0  # multiplies each route's traffic density
+    max_vehicles: int = 24  # cap on simulated vehicles (cost is O(N^2))
+    off_road_margin: float = 0.5  # metres beyond the lane edge (vehicle centre) that count as off-road
+    route_deviation_distance: float = 4.0  # metres away from every route lane that end the route (CARLA: 30)
+
+    def validate(self) -> None:
+        for key in ("traffic_window_ahead", "route_deviation_distance"):
+            if not getattr(self, key) > 0:
+                raise ConfigError(f"config key '{key}': must be > 0, got {getattr(self, key)}")
+        for key in ("traffic_window_behind", "traffic_density_scale", "max_vehicles"):
+            if getattr(self, key) < 0:
+                raise ConfigError(f"config key '{key}': must be >= 0, got {getattr(self, key)}")
+
+
+@dataclass
 class DriveEnvConfig:
-    """Settings of one driving environment (``clear/Drive-v0``)."""
+    """Settings of one driving environment (``clear/Drive-v0``): the driving task (action space, anchors,
+    bounds, camera, frequencies, route, reward and metric rules), then each backend's own section."""
 
     backend: str = "highway"  # simulator: highway (embedded, highway-env) | carla (CarlaDriveEnv, section carla)
     suite: str = "train"  # route suite: train | validation | longest6 | bench2drive (carla: a carla.route_files key)
@@ -75,21 +97,17 @@ class DriveEnvConfig:
     min_speed_command: float = 0.0  # v_min [m/s]
     max_speed_command: float = 35.0  # v_max [m/s]
     target_point_distances: list[float] = field(default_factory=lambda: [20.0, 50.0])  # [m] ahead
-    traffic_window_behind: float = 60.0  # background traffic lives in [ego - behind, ego + ahead] [m]
-    traffic_window_ahead: float = 160.0
-    traffic_density_scale: float = 1.0  # multiplies each route's traffic density
-    max_vehicles: int = 24  # cap on simulated vehicles (cost is O(N^2))
     blocked_timeout_s: float = 25.0  # terminate when the route progress stalls this long
-    off_road_margin: float = 0.5  # metres beyond the lane edge (vehicle centre) that count as off-road
-    route_deviation_distance: float = 4.0  # metres away from every route lane that end the route
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
+    highway: HighwayBackendConfig = field(default_factory=HighwayBackendConfig)  # read only with backend: highway
     carla: CarlaBackendConfig = field(default_factory=CarlaBackendConfig)  # read only with backend: carla
 
     def validate(self) -> None:
         if self.backend not in BACKENDS:
             raise ConfigError(f"config key 'backend': {self.backend!r} is not one of {', '.join(BACKENDS)}")
-        validate_section("carla", self.carla)  # its own values, checked on every backend
+        validate_section("highway", self.highway)  # each backend's own values, checked on every backend
+        validate_section("carla", self.carla)
         validate_section("reward", self.reward)
         if self.backend == "carla":
             with config_section("carla"):
@@ -121,15 +139,12 @@ class DriveEnvConfig:
             "pixels_per_metre",
             "lateral_limit",
             "max_speed_command",
-            "traffic_window_ahead",
             "blocked_timeout_s",
-            "route_deviation_distance",
         ):
             if not getattr(self, key) > 0:
                 raise ConfigError(f"config key '{key}': must be > 0, got {getattr(self, key)}")
-        for key in ("min_speed_command", "traffic_window_behind", "traffic_density_scale", "max_vehicles"):
-            if getattr(self, key) < 0:
-                raise ConfigError(f"config key '{key}': must be >= 0, got {getattr(self, key)}")
+        if self.min_speed_command < 0:
+            raise ConfigError(f"config key 'min_speed_command': must be >= 0, got {self.min_speed_command}")
         if self.min_speed_command >= self.max_speed_command:
             raise ConfigError(
                 f"config key 'min_speed_command': {self.min_speed_command} is not below "
@@ -252,10 +267,10 @@ class DriveEnv(gym.Env):
             self.ego,
             np.random.default_rng(traffic_seed),
             TrafficConfigView(
-                self.config.traffic_window_behind,
-                self.config.traffic_window_ahead,
-                self.config.traffic_density_scale,
-                self.config.max_vehicles,
+                self.config.highway.traffic_window_behind,
+                self.config.highway.traffic_window_ahead,
+                self.config.highway.traffic_density_scale,
+                self.config.highway.max_vehicles,
             ),
         )
         self.traffic.populate()
@@ -346,7 +361,7 @@ class DriveEnv(gym.Env):
         delta_rc = (self.progress - previous) / geometry.length
         speed_limit = geometry.speed_limit_at(self.progress)
         self.metrics.progress = self.progress
-        off_road = lane.distance(ego.position) > lane.width_at(s) / 2 + cfg.off_road_margin
+        off_road = lane.distance(ego.position) > lane.width_at(s) / 2 + cfg.highway.off_road_margin
         self.metrics.record_step(
             ego.speed,
             ego.heading,
@@ -366,7 +381,7 @@ class DriveEnv(gym.Env):
             self.controller.reset()  # the ego was put back on its lane: no stale steering state
         truncated = False
         if termination is None:  # else (train protocol) the collision / excursion ends the episode
-            deviated = not on_route and self._distance_to_route(ego.position) > cfg.route_deviation_distance
+            deviated = not on_route and self._distance_to_route(ego.position) > cfg.highway.route_deviation_distance
             stalled = self.time - self._last_progress_gain_time
             termination, truncated = route_end(
                 self.metrics, deviated, stalled, cfg.blocked_timeout_s, self.time, spec.time_limit

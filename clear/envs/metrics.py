@@ -29,7 +29,7 @@ Driving score. DS = RC x product of penalties, RC in percent of the route's leng
   emergency vehicles.
 
 Leaving the drivable area: one rule per event, so no metre is penalised twice. Under ``leaderboard``
-an excursion (vehicle centre more than ``off_road_margin`` beyond its lane's edge) is one
+an excursion (vehicle centre more than ``highway.off_road_margin`` beyond its lane's edge) is one
 ``collision_layout`` and the ego is put back on that lane (``protocol.return_to_lane``); the metres
 driven on the step that left the road are not added to the outside-route-lanes distance, which only
 counts metres driven on lanes that are not route lanes (a wrong exit ramp, the crossing road). LB2.0
