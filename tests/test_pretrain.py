@@ -81,7 +81,8 @@ def test_outputs_live_in_the_identity_folder_and_a_rerun_reuses_them(pretrained,
     assert final == root / "runs" / "pretrain" / recipe.identity / "vla.pt"
     assert (root / "runs" / "pretrain" / "latest" / "vla.pt").resolve() == final
     ray_train = root / "runs" / "pretrain" / recipe.identity / "ray_train" / f"pretrain-{recipe.identity}"
-    assert any(ray_train.glob("checkpoint_*"))  # the Ray Train run is named after the identity too
+    # The Ray Train run is named after the identity too; of its 3 epoch checkpoints keep_checkpoints=2 are left.
+    assert len([p for p in ray_train.glob("checkpoint_*") if p.is_dir()]) == 2
     monkeypatch.setattr(pretrain, "connect", lambda *a, **k: pytest.fail("Ray started for a cached result"))
     again, final_again = _run_pretrain(overrides)
     assert final_again == final and again.cached is not None
