@@ -42,6 +42,8 @@ from pipelines.pretrain import PretrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCHER = ROOT / "infra" / "ray-cluster.yaml"
+LAUNCHER_CARLA = ROOT / "infra" / "ray-cluster-carla.yaml"  # the same cluster, CARLA servers on the V100 nodes
+LAUNCHERS = [LAUNCHER, LAUNCHER_CARLA]
 RAYCLUSTER = ROOT / "infra" / "kuberay" / "raycluster.yaml"
 RAYJOB = ROOT / "infra" / "kuberay" / "rayjob.yaml"
 FULL_PAPER = ROOT / "infra" / "full_paper.yaml"
@@ -74,18 +76,20 @@ def job_config():
 # --- the launcher YAML ------------------------------------------------------------------------------
 
 
-def test_launcher_yaml_matches_the_installed_rays_autoscaler_schema():
+@pytest.mark.parametrize("launcher", LAUNCHERS, ids=lambda p: p.name)
+def test_launcher_yaml_matches_the_installed_rays_autoscaler_schema(launcher):
     from ray.autoscaler._private.util import prepare_config, validate_config
 
-    config = _yaml(LAUNCHER)
+    config = _yaml(launcher)
     schema = json.loads((Path(ray.__file__).parent / "autoscaler" / "ray-schema.json").read_text())
     jsonschema.validate(config, schema)
     # What `ray up` does before it talks to the cloud: merge the provider's defaults, validate again.
     validate_config(prepare_config(copy.deepcopy(config)))
 
 
-def test_launcher_yaml_keeps_the_security_defaults():
-    config = _yaml(LAUNCHER)
+@pytest.mark.parametrize("launcher", LAUNCHERS, ids=lambda p: p.name)
+def test_launcher_yaml_keeps_the_security_defaults(launcher):
+    config = _yaml(launcher)
     assert config["provider"]["use_internal_ips"] is True  # no public addresses
     assert set(config["provider"]["security_group"]) == {"GroupName"}  # no extra inbound rule
     for name, node in config["available_node_types"].items():
@@ -112,6 +116,52 @@ def test_launcher_and_kuberay_describe_the_same_cluster():
     assert shape(launcher) == shape(kuberay)
     gpus = {t.name: t.max_count * t.resources["GPU"] for t in launcher.workers}
     assert gpus == {"simulator_v100": 32, "learner_h100": 8}  # the paper: 32 V100s for simulators, 8 H100s
+
+
+def _supervisor_command(node_type: dict) -> list[str]:
+    """The carla_servers command line a node type's setup commands start (its redirections dropped)."""
+    (line,) = [c for c in node_type["worker_setup_commands"] if "clear.platform.carla_servers" in c]
+    words = shlex.split(line)
+    words = words[: next(i for i, w in enumerate(words) if w.startswith(">"))]
+    assert words[:3] == ["setsid", "nohup", "python"] and words[3:5] == ["-m", "clear.platform.carla_servers"]
+    return words[5:]
+
+
+def test_the_carla_launcher_is_the_base_cluster_plus_carla_on_the_simulator_nodes():
+    base, carla = _yaml(LAUNCHER), _yaml(LAUNCHER_CARLA)
+    simulators = carla["available_node_types"]["simulator_v100"]
+    extra = {key: simulators.pop(key) for key in ("docker", "worker_setup_commands")}
+    assert carla.pop("cluster_name") != base.pop("cluster_name")
+    assert carla == base, "infra/ray-cluster-carla.yaml drifted from infra/ray-cluster.yaml"
+    # A node type's setup commands replace the global ones: the token stays owner-only, the project installed.
+    assert extra["worker_setup_commands"][: len(base["setup_commands"])] == base["setup_commands"]
+    assert "worker_image" in extra["docker"] and "NVIDIA_DRIVER_CAPABILITIES=all" in " ".join(
+        extra["docker"]["worker_run_options"]
+    )
+    assert "carla_servers" not in json.dumps(base)  # highway-env clusters start no CARLA
+
+
+def test_the_carla_launchers_servers_are_the_ones_the_env_and_the_fit_check_expect(tmp_path, capsys):
+    """The supervisor's command line parses (as the CLI parses it) into one server per env slot: as many
+    as a node's GPUs x 2, on the ports CarlaDriveEnv connects to; the paper pipeline on CARLA then fits."""
+    from clear.envs.carla.env import CarlaBackendConfig
+    from clear.platform.carla_servers import _build_parser, load_cli_config, main
+
+    simulators = _yaml(LAUNCHER_CARLA)["available_node_types"]["simulator_v100"]
+    args = _supervisor_command(simulators)
+    assert main([*args, "--dry-run"]) == 0
+    servers = capsys.readouterr().out.splitlines()
+    supervisor = load_cli_config(_build_parser().parse_args(args))
+    assert len(servers) == 16 == simulators["resources"]["GPU"] * supervisor.servers_per_gpu
+    assert supervisor.gpus == list(range(int(simulators["resources"]["GPU"])))
+    env = CarlaBackendConfig()
+    assert (supervisor.base_port, supervisor.port_stride) == (env.connection.port, env.port_stride)
+
+    routes = tmp_path / "routes.xml"
+    routes.write_text(CARLA_ROUTES)
+    carla = ["env.backend=carla", f"env.carla.route_files.train={routes}", f"env.carla.servers_per_host={len(servers)}"]
+    config = load_config(FinetuneConfig, FINETUNE_PAPER, carla)
+    assert check_fit("finetune", finetune_demands(config), load_cluster(LAUNCHER_CARLA)).ok
 
 
 # --- the KubeRay manifests --------------------------------------------------------------------------
