@@ -73,6 +73,8 @@ available_node_types:
     worker_setup_commands:
       - chmod 600 ~/.ray/auth_token
       - pip install -e "$HOME/clear[carla]"
+      # The same shared storage as the global setup_commands (these replace them on this node type):
+      # - sudo mkdir -p /mnt/clear && sudo mount -t nfs4 -o nfsvers=4.1 fs-REPLACE.efs.us-west-2.amazonaws.com:/ /mnt/clear
       - >-
         setsid nohup python -m clear.platform.carla_servers --gpus 0,1,2,3,4,5,6,7 --servers-per-gpu 2
         --executable /opt/carla/CarlaUE4.sh --log-dir /tmp/carla-servers
@@ -120,7 +122,7 @@ setup_commands:
 # The dashboard (and with it the job API, port 8265) binds the head's private address: the Ray Train
 # controller and the state API are reached from the other nodes, so not loopback; not 0.0.0.0 either
 # (the docker bridge and any other interface stay unbound). Reach it from inside the VPC
-# (`ray get-head-ip infra/ray-cluster.yaml`), or over an SSH tunnel to that address.
+# (`ray get-head-ip infra/ray-cluster-carla.yaml`), or over an SSH tunnel to that address.
 head_start_ray_commands:
   - ray stop
   - >-

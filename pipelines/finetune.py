@@ -562,7 +562,7 @@ class FinetuneRecipe:
         self.board = None
         self.tracker = Tracker(config.tracking)
         self.vla_extra: dict = {}
-        self.vla_base_weights: str | None = None  # the VLA config's pretrained_path: learners load it too
+        self.vla_base_weights: str | None = None  # the folder of the VLA's base weights: learners load it too
         self.identity = ""
         self.stage: StageRun | None = None
         self.cached: StageResult | None = None
@@ -572,6 +572,7 @@ class FinetuneRecipe:
         from clear.data.shards import sha256_file
         from clear.models.acting import resolve_policy_config
         from clear.models.checkpoint import read_checkpoint
+        from clear.models.vla import local_pretrained_folder
 
         cfg = self.config
         ensure_local(cfg.pretrain_checkpoint, cfg.runs_root)  # pretrained on another node: from the store
@@ -583,7 +584,8 @@ class FinetuneRecipe:
                 f"{image} images, the env renders {[cfg.env.image_height, cfg.env.image_width]}"
             )
         self.vla_extra = payload["extra"]
-        self.vla_base_weights = payload["config"].get("pretrained_path")
+        base = local_pretrained_folder(payload["config"].get("preset", ""), payload["config"].get("pretrained_path"))
+        self.vla_base_weights = str(base) if base is not None else None
         # phi's waypoint spacing is the VLA's own label setting; a disagreeing policy.* fails here, before work.
         cfg.policy = resolve_policy_config(cfg.policy, payload["config"], cfg.pretrain_checkpoint)
         self.identity = stage_identity(

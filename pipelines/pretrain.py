@@ -435,10 +435,13 @@ class PretrainRecipe:
             check_shared_storage({"runs_root": self.config.runs_root}, self.learner_inputs())
 
     def learner_inputs(self) -> dict[str, str]:
-        """What every learner reads, by config key: the dataset and the base weights (InternVL3-1B)."""
+        """What every learner reads, by config key: the dataset and the base weights' folder (InternVL3-1B)."""
+        from clear.models.vla import local_pretrained_folder
+
         inputs = {"data_dir": self.config.data_dir}
-        if self.config.model.pretrained_path:
-            inputs["model.pretrained_path"] = self.config.model.pretrained_path
+        base = local_pretrained_folder(self.config.model.preset, self.config.model.pretrained_path)
+        if base is not None:
+            inputs["model.pretrained_path"] = str(base)
         return inputs
 
     def train(self):

@@ -99,10 +99,20 @@ def test_the_base_weights_are_an_input_every_learner_must_see(tmp_path):
     data = str(tmp_path / "dataset")
     plain = PretrainRecipe(load_config(PretrainConfig, PRETRAIN_CONFIG, [f"data_dir={data}"]))
     assert plain.learner_inputs() == {"data_dir": data}
-    lora = PretrainRecipe(
-        load_config(PretrainConfig, PRETRAIN_CONFIG, [f"data_dir={data}", f"model.pretrained_path={base}"])
-    )
-    assert lora.learner_inputs() == {"data_dir": data, "model.pretrained_path": str(base)}
+
+    def pretrain_recipe(*overrides: str) -> PretrainRecipe:
+        return PretrainRecipe(load_config(PretrainConfig, PRETRAIN_CONFIG, [f"data_dir={data}", *overrides]))
+
+    real = "model.preset=internvl3-1b"
+    assert pretrain_recipe(real, f"model.pretrained_path={base}").learner_inputs() == {
+        "data_dir": data,
+        "model.pretrained_path": str(base),
+    }
+    # A hub id is read from each node's Hugging Face cache; the tiny preset reads no base weights.
+    assert pretrain_recipe(real, "model.pretrained_path=OpenGVLab/InternVL3-1B-hf").learner_inputs() == {
+        "data_dir": data
+    }
+    assert pretrain_recipe(f"model.pretrained_path={base}").learner_inputs() == {"data_dir": data}
 
     checkpoint = save_tiny_random_vla(tmp_path / "vla.pt", extra={"dataset_hash": "test"})
     where = [f"pretrain_checkpoint={checkpoint}", f"runs_root={tmp_path / 'runs'}"]
@@ -110,7 +120,7 @@ def test_the_base_weights_are_an_input_every_learner_must_see(tmp_path):
     recipe.identify()
     assert recipe.learner_inputs() == {"pretrain_checkpoint": str(checkpoint)}  # full weights: nothing else
     payload = torch.load(checkpoint, weights_only=True)
-    payload["config"]["pretrained_path"] = str(base)  # as pretrain writes a LoRA checkpoint of a real base
+    payload["config"].update(preset="internvl3-1b", pretrained_path=str(base))  # as pretrain writes a real one
     torch.save(payload, checkpoint)
     recipe = FinetuneRecipe(load_config(FinetuneConfig, FINETUNE_CONFIG, where))
     recipe.identify()

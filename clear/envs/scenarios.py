@@ -201,7 +201,7 @@ class HardBrakeVehicle(NpcVehicle):
 
 @dataclass
 class TrafficConfigView:
-    """The traffic settings the manager needs (a slice of DriveEnvConfig)."""
+    """The traffic settings the manager needs (a slice of HighwayBackendConfig, ``env.highway``)."""
 
     window_behind: float
     window_ahead: float

@@ -279,17 +279,27 @@ def internvl3_1b_backbone_config(vocab_size: int = 151674, image_token_id: int =
     )
 
 
+def local_pretrained_folder(preset: str, pretrained_path: str | None) -> Path | None:
+    """The folder the base weights are read from, if they are (None: the tiny preset, which has none, or a
+    hub id such as ``OpenGVLab/InternVL3-1B-hf``, found in each machine's Hugging Face cache)."""
+    if preset == "tiny" or pretrained_path is None:
+        return None
+    looks_local = (
+        Path(pretrained_path).expanduser().exists()
+        or pretrained_path.startswith((".", "/", "~"))
+        or pretrained_path.count("/") != 1
+    )
+    return Path(pretrained_path).expanduser() if looks_local else None
+
+
 def _resolve_pretrained(config: VLAConfig) -> str:
     source = config.pretrained_path or DEFAULT_PRETRAINED
     how = (
         f"download it on a machine with hub access (`hf download {DEFAULT_PRETRAINED} --local-dir DIR`), "
         "copy DIR here and set the VLA config key 'pretrained_path' to DIR"
     )
-    looks_local = config.pretrained_path is not None and (
-        Path(source).expanduser().exists() or source.startswith((".", "/", "~")) or source.count("/") != 1
-    )
-    if looks_local:
-        folder = Path(source).expanduser()
+    folder = local_pretrained_folder(config.preset, config.pretrained_path)
+    if folder is not None:
         has_weights = folder.is_dir() and (any(folder.glob("*.safetensors")) or any(folder.glob("*.bin")))
         if not (folder.is_dir() and (folder / "config.json").is_file() and has_weights):
             raise PretrainedWeightsNotFoundError(

@@ -124,7 +124,7 @@ def simulator_demand(name: str, pool: Any, simulator_resource: str, env: Any = N
     if pool.backend != "ray":
         return None  # backend=local steps the envs in the caller's process: nothing to place
     asked = actor_resources(pool, simulator_resource)
-    bundle = _bundle(CPU=asked["num_cpus"], GPU=asked["num_gpus"], **asked["resources"])
+    bundle = _bundle(**{"CPU": asked["num_cpus"], "GPU": asked["num_gpus"], **asked["resources"]})
     servers = _carla_servers(env)
     return Demand(name, bundle, pool.num_actors, pool.envs_per_actor if servers else 0, servers)
 
@@ -134,7 +134,9 @@ def learner_demand(name: str, num_workers: int, use_gpu: bool, cpus_per_worker: 
     from clear.platform.learner_group import learner_resources
 
     return Demand(
-        name, _bundle(**learner_resources(cpus_per_worker, learner_resource), GPU=1 if use_gpu else 0), num_workers
+        name,
+        _bundle(**{**learner_resources(cpus_per_worker, learner_resource), "GPU": 1 if use_gpu else 0}),
+        num_workers,
     )
 
 
@@ -343,25 +345,26 @@ def check_fit(stage: str, demands: Sequence[Demand], cluster: Cluster) -> FitRep
     for demand in demands:
         if demand.name in report.unplaced:
             report.reasons[demand.name] = _why(demand, cluster)
-        shortage = _carla_shortage(demand, report.placed[demand.name], cluster)
+        shortage = _carla_shortage(demand, cluster)
         if shortage:
             report.short_of_servers[demand.name] = shortage
     return report
 
 
-def _carla_shortage(demand: Demand, placed: Counter[str], cluster: Cluster) -> str | None:
-    """Why a node the demand lands on may run more CARLA envs than it has servers (None: it cannot).
+def _carla_shortage(demand: Demand, cluster: Cluster) -> str | None:
+    """Why a node the demand may land on could run more CARLA envs than it has servers (None: none can).
 
     Ray packs bundles onto a node until one of its resources runs out, so a node can end up with as many
     of them as its resources allow: each of their envs then claims a server of that node, and one that
-    finds none fails (clear/envs/carla/server_slots.py). Checked per node type, for the most a node holds."""
+    finds none fails (clear/envs/carla/server_slots.py). Checked for every node type that can hold one,
+    for the most a node of it holds (where this packing happened to put them is one of Ray's choices)."""
     if not demand.carla_envs_per_bundle:
         return None
     need = _units(demand.bundle)
     for node_type in cluster.node_types:
-        if not placed.get(node_type.name):
-            continue
         offered = _units(node_type.resources)
+        if not _fits(need, offered):
+            continue
         most = min((offered[name] // amount for name, amount in need.items() if amount), default=demand.count)
         held = most if demand.queued else min(most, demand.count)
         envs = held * demand.carla_envs_per_bundle
