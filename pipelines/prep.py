@@ -394,8 +394,9 @@ class PrepRecipe:
         self.tracker.log_artifact(path)
         shard_files = [self.root / e["file"] for e in shards]
         files = [path, self.root / TOKENIZER_FILE, *shard_files]
-        # Under a store runs_root each task uploaded its shard, checked above against the task's checksum.
-        self.stage.complete({"dataset": self.root}, files, published=shard_files if self.stage.store else ())
+        # Under a store runs_root each task uploaded its shard, checked above against the task's checksum
+        # (without a store, complete() has nothing to upload and ignores ``published``).
+        self.stage.complete({"dataset": self.root}, files, published=shard_files)
         return manifest
 
     def train_tokenizer(self, shards: list[dict]) -> dict:
