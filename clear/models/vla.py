@@ -316,8 +316,7 @@ def build_backbone(config: VLAConfig, tokenizer) -> InternVLForConditionalGenera
     ids = special_token_ids(tokenizer)
     if config.preset == "tiny":
         backbone = InternVLForConditionalGeneration(tiny_backbone_config(config, len(tokenizer), ids.image_context))
-        # transformers' @wraps(nn.Module.to) keeps the unbound ``self`` in the signature mypy sees
-        return backbone.to(DTYPES[config.dtype])  # type: ignore[arg-type]
+        return backbone.to(DTYPES[config.dtype])
     source = _resolve_pretrained(config)
     try:
         backbone = InternVLForConditionalGeneration.from_pretrained(
