@@ -11,8 +11,9 @@ import ray
 from _sim_cpu import _progress, _tree_cpu
 from _sim_units import PoolDriver, RawProcesses, _expert_from
 
+from clear.cluster import ClusterConfig
 from clear.envs import DriveEnvConfig, DriveEnvFactory
-from clear.platform import ClusterConfig, SimPoolConfig, SimulatorHost, SimulatorPool, derive_seed
+from clear.rollout import SimPoolConfig, SimulatorHost, SimulatorPool, derive_seed
 
 TARGET_OVERHEAD_PCT = 5.0
 # Pool phases: one pool per groups_per_actor value, each driven in these modes (described in MODES).

@@ -13,7 +13,7 @@ import numpy as np
 
 from clear.benchmarking import progress
 from clear.envs import DriveEnv, make_env_config
-from clear.platform import derive_seed
+from clear.rollout import derive_seed
 
 
 def _progress(message: str) -> None:

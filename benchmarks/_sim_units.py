@@ -16,7 +16,7 @@ import ray
 from _sim_cpu import CpuWatch
 
 from clear.envs import DriveEnvConfig, DriveEnvFactory
-from clear.platform import SimulatorHost, SimulatorPool, derive_seed
+from clear.rollout import SimulatorHost, SimulatorPool, derive_seed
 
 
 def _expert_from(results: list[tuple]) -> list:

@@ -51,8 +51,8 @@ from clear.benchmarking import (  # noqa: E402
     progress,
     usable_cores,
 )
-from clear.platform.sim_host import derive_seed  # noqa: E402
 from clear.rl.buffer import Batch  # noqa: E402
+from clear.rollout.sim_host import derive_seed  # noqa: E402
 from pipelines.finetune import FinetuneConfig  # noqa: E402
 
 NAME = "rl_throughput"
@@ -86,7 +86,7 @@ def first_reset_seed(config: FinetuneConfig) -> int:
 def record_trace(config: FinetuneConfig, policy, steps_per_env: int) -> dict:
     """The policy drives the stage's envs in-process; returns per-env commands and what it saw."""
     from clear.envs import DriveEnvFactory
-    from clear.platform.sim_host import SimulatorHost
+    from clear.rollout.sim_host import SimulatorHost
 
     n = config.simulators.num_actors * config.simulators.envs_per_actor
     host = SimulatorHost(DriveEnvFactory(config.env), list(range(n)))
@@ -122,7 +122,7 @@ def record_trace(config: FinetuneConfig, policy, steps_per_env: int) -> dict:
 def _replay_worker(args: tuple) -> dict:
     env_config, env_indices, seed, commands = args
     from clear.envs import DriveEnvFactory
-    from clear.platform.sim_host import SimulatorHost
+    from clear.rollout.sim_host import SimulatorHost
 
     host = SimulatorHost(DriveEnvFactory(env_config), env_indices)
     host.reset([derive_seed(seed, g) for g in env_indices])

@@ -184,11 +184,11 @@ def drive(config: dict, rank: int, world: int, wrap=None, all_reduce=None) -> di
     import torch
     import torch.distributed as dist
 
-    from clear.platform import SimPoolConfig, SimulatorPool
-    from clear.platform.sampler import RolloutSampler
-    from clear.platform.stepper import CollectionConfig
     from clear.rl import MLPActorCritic, PPOConfig, ppo_update
+    from clear.rl.collector import RolloutSampler
     from clear.rl.ppo import all_reduce_mean
+    from clear.rollout import SimPoolConfig, SimulatorPool
+    from clear.rollout.stepper import CollectionConfig
 
     torch.manual_seed(rank)
     actors = config["actors"] // world

@@ -44,9 +44,9 @@ from _sim_compare import PHASES, TARGET_OVERHEAD_PCT, calibrate, measure_pool_vs
 from _sim_cpu import CONTENDED_FOREIGN_CORES, _progress, measure_raw_suite, with_retries  # noqa: E402
 
 from clear.benchmarking import emit, json_stdout, machine_info  # noqa: E402
+from clear.cluster import ClusterConfig, connect, shutdown  # noqa: E402
 from clear.envs import DriveEnvConfig, make_env_config  # noqa: E402
 from clear.envs.routes import SUITES  # noqa: E402
-from clear.platform import ClusterConfig, connect, shutdown  # noqa: E402
 
 SEED = 0
 MODES = {

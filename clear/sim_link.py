@@ -1,8 +1,8 @@
 """Reaching a simulator server: capped back-off, a reachability probe, and the exception for a lost server.
 
 Why a module of its own, with no imports beyond the standard library: the CARLA adapter
-(``clear.envs.carla.connection``), the server supervisor (``clear.platform.carla_servers``) and the simulator
-pool's recovery (``clear.platform.sim_recovery``) all need these, and neither ``clear.platform`` (Ray) nor
+(``clear.envs.carla.connection``), the server supervisor (``clear.cluster.carla_servers``) and the simulator
+pool's recovery (``clear.rollout.sim_recovery``) all need these, and neither ``clear.rollout`` (Ray) nor
 ``clear.envs`` (gymnasium, highway-env) should load the other's dependencies to get them.
 """
 
@@ -27,7 +27,7 @@ class SimulatorLost(RuntimeError):
 def backoff_delay(attempt: int, base_s: float, cap_s: float, factor: float = 2.0) -> float:
     """Seconds before retry ``attempt`` (1 = the first): ``base_s * factor**(attempt - 1)``, capped at ``cap_s``.
 
-    The one back-off of the CARLA code: client reconnects here and ``clear.platform.carla_servers``' restarts.
+    The one back-off of the CARLA code: client reconnects here and ``clear.cluster.carla_servers``' restarts.
     """
     if attempt < 1:
         raise ValueError(f"attempt counts from 1, got {attempt}")

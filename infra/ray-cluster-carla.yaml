@@ -1,7 +1,7 @@
 # infra/ray-cluster.yaml with CARLA on the simulator nodes: the same cluster (tests/test_infra.py checks that
 # nothing else differs), but each V100 node runs the image infra/carla/Dockerfile builds (Ray + CARLA in
 # /opt/carla) and starts 16 CARLA servers (8 GPUs x 2, rpc ports 2000, 2004, ..., 2060) under
-# clear.platform.carla_servers before `ray start`. Use it for stages run with env.backend=carla and
+# clear.cluster.carla_servers before `ray start`. Use it for stages run with env.backend=carla and
 # env.carla.servers_per_host=16 (infra/README.md has the command line; the fit check counts the servers).
 #   ray up infra/ray-cluster-carla.yaml
 # Checked by tests/test_infra.py like the base file, plus: the supervisor's command line parses and gives
@@ -76,7 +76,7 @@ available_node_types:
       # The same shared storage as the global setup_commands (these replace them on this node type):
       # - sudo mkdir -p /mnt/clear && sudo mount -t nfs4 -o nfsvers=4.1 fs-REPLACE.efs.us-west-2.amazonaws.com:/ /mnt/clear
       - >-
-        setsid nohup python -m clear.platform.carla_servers --gpus 0,1,2,3,4,5,6,7 --servers-per-gpu 2
+        setsid nohup python -m clear.cluster.carla_servers --gpus 0,1,2,3,4,5,6,7 --servers-per-gpu 2
         --executable /opt/carla/CarlaUE4.sh --log-dir /tmp/carla-servers
         > /tmp/carla-servers.log 2>&1 < /dev/null &
     node_config:

@@ -8,7 +8,7 @@
 #
 # Checked by tests/test_infra.py against the installed Ray's autoscaler schema (ray-schema.json) and
 # ray's own validate_config, and its node types against every bundle the paper configs request
-# (clear/platform/resource_fit.py). Never launched from this repository.
+# (clear/cluster/resource_fit.py). Never launched from this repository.
 cluster_name: clear-paper
 
 # 4 simulator nodes + 1 learner node.

@@ -9,7 +9,7 @@ Space" table, 39.89 vs 33.91 DS on longest6). ``scaling``: the ladder of ``ablat
 10M / 40M / 100M, 1 : 4 : 10, each with its own total / mini batch) at the local size. Every arm is
 finetuned with ``ablation.seeds`` training seeds; ``ablation.scale`` multiplies every arm's sample budget
 (the ratio between ladder points stays). prep and pretrain are shared by all arms and cached by identity,
-as are finetune and evaluate runs already made (``clear/platform/stages.py``).
+as are finetune and evaluate runs already made (``clear/runs/stages.py``).
 
 MLflow: one parent run per ablation (tags ``ablation``), one child per (arm, training seed) (tags
 ``ablation``, ``arm``, ``seed``; its finetune and evaluate stage runs nested under it, and its evaluation
@@ -48,6 +48,7 @@ from typing import Any, ClassVar
 from mlflow.exceptions import MlflowException
 
 from clear.atomic import write_json_atomic, write_text_atomic
+from clear.cluster import connect, shutdown
 from clear.config import ConfigError, parse_stage_command, stage_main, to_dict, validate_section
 from clear.eval import reproduction
 from clear.eval.ablation import (
@@ -59,14 +60,13 @@ from clear.eval.ablation import (
     plot_ablation,
 )
 from clear.eval.policies import EXPERT
-from clear.eval.results import EpisodeResult, read_csv
 from clear.eval.tables import write_csv_rows
 from clear.models.acting import ACTION_SPACES
-from clear.platform import connect, shutdown
-from clear.platform.job_paths import check_job_paths
-from clear.platform.runs_store import scrub
-from clear.platform.stages import StageOptions, StageRun, stage_identity
-from clear.platform.tracking import PARENT_TAG, Tracker, probe_tracking
+from clear.rollout.episode_result import EpisodeResult, read_csv
+from clear.runs.job_paths import check_job_paths
+from clear.runs.stages import StageOptions, StageRun, stage_identity
+from clear.runs.store import scrub
+from clear.runs.tracking import PARENT_TAG, Tracker, probe_tracking
 from pipelines.evaluate import LABEL_PATTERN, run_evaluate
 from pipelines.finetune import run_finetune
 from pipelines.full import STAGES, FullConfig, add_force_argument, check_forced, run_stage_list, set_key

@@ -18,7 +18,7 @@ learning curve read back from MLflow (``finetune_run_id``), and one video per ``
 the VLA plan and the residual-corrected waypoints (``clear.eval.qualitative``, driven through the same
 runner on an in-process pool of one env).
 
-Everything lands atomically under ``<runs_root>/evaluate/<identity>/`` (``clear.platform.stages``: a
+Everything lands atomically under ``<runs_root>/evaluate/<identity>/`` (``clear.runs.stages``: a
 rerun of the same policies and settings reuses it) and in the stage's MLflow run; the closed-loop Markdown
 table is printed at the end.
 
@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from clear.atomic import write_json_atomic, write_text_atomic
+from clear.cluster import ClusterConfig, connect, shutdown
 from clear.config import (
     ConfigError,
     StageInputError,
@@ -62,7 +63,6 @@ from clear.eval.qualitative import (
     read_panel,
     subsample,
 )
-from clear.eval.results import EpisodeResult, write_csv
 from clear.eval.tables import (
     DIFFERENCE_METRICS,
     Difference,
@@ -75,12 +75,13 @@ from clear.eval.tables import (
     write_csv_rows,
 )
 from clear.models.acting import FrozenVLAPolicy
-from clear.platform import ClusterConfig, SimPoolConfig, build_pool, connect, derive_seed, shutdown
-from clear.platform.episode_runner import EpisodeJob, EpisodeRunner
-from clear.platform.job_paths import check_stage_paths, resolve_runs_root
-from clear.platform.runs_store import ensure_local
-from clear.platform.shared_storage import check_shared_storage
-from clear.platform.stages import (
+from clear.rollout import SimPoolConfig, build_pool, derive_seed
+from clear.rollout.episode_result import EpisodeResult, write_csv
+from clear.rollout.episode_runner import EpisodeJob, EpisodeRunner
+from clear.rollout.stepper import CollectionConfig
+from clear.runs.job_paths import check_stage_paths, resolve_runs_root
+from clear.runs.shared_storage import check_shared_storage
+from clear.runs.stages import (
     StageOptions,
     StageResult,
     StageRun,
@@ -89,8 +90,8 @@ from clear.platform.stages import (
     identity_config,
     stage_identity,
 )
-from clear.platform.stepper import CollectionConfig
-from clear.platform.tracking import Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
+from clear.runs.store import ensure_local
+from clear.runs.tracking import Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 
 log = logging.getLogger("clear.evaluate")
 

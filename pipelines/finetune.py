@@ -37,21 +37,22 @@ from typing import ClassVar
 
 import torch
 
+from clear.cluster import ClusterConfig, connect, shutdown
+from clear.cluster.learner_group import check_retention, export_checkpoint_file, fit_learner_group
 from clear.config import ConfigError, config_hash, parse_stage_command, stage_main, to_dict, validate_section
 from clear.envs.drive_env import DriveEnvConfig
 from clear.eval.validation import TERMINATIONS, ValidationConfig
 from clear.models.acting import PolicyConfig
 from clear.models.policy_checkpoint import DRIVING_SETTINGS
-from clear.platform import ClusterConfig, SimPoolConfig, connect, shutdown
-from clear.platform.job_paths import check_stage_paths, resolve_runs_root
-from clear.platform.learner_group import check_retention, export_checkpoint_file, fit_learner_group
-from clear.platform.preemption import PreemptionConfig
-from clear.platform.runs_store import ensure_local, scrub
-from clear.platform.shared_storage import check_shared_storage
-from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
-from clear.platform.stepper import CollectionConfig
-from clear.platform.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 from clear.rl.ppo import PPOConfig
+from clear.rollout import SimPoolConfig
+from clear.rollout.preemption import PreemptionConfig
+from clear.rollout.stepper import CollectionConfig
+from clear.runs.job_paths import check_stage_paths, resolve_runs_root
+from clear.runs.shared_storage import check_shared_storage
+from clear.runs.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
+from clear.runs.store import ensure_local, scrub
+from clear.runs.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 
 log = logging.getLogger("clear.finetune")
 
@@ -291,7 +292,7 @@ def initial_actor_critic(cfg: FinetuneConfig, feature_dim: int):
     replaces them.
     """
     from clear.models.acting import build_actor_critic
-    from clear.platform import derive_seed
+    from clear.rollout import derive_seed
 
     env = cfg.env
     with torch.random.fork_rng(devices=[]):
@@ -318,10 +319,10 @@ def train_loop_per_worker(loop_config: dict) -> None:
     from clear.models.acting import FrozenVLAPolicy
     from clear.models.checkpoint import model_from_payload, read_checkpoint
     from clear.models.policy_checkpoint import save_policy_checkpoint
-    from clear.platform import SimulatorPool, derive_seed
-    from clear.platform.preemption import StragglerCheck
-    from clear.platform.sampler import RolloutSampler
+    from clear.rl.collector import RolloutSampler
     from clear.rl.ppo import learning_rate, ppo_update
+    from clear.rollout import SimulatorPool, derive_seed
+    from clear.rollout.preemption import StragglerCheck
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg: FinetuneConfig = loop_config["config"]
@@ -632,7 +633,7 @@ class FinetuneRecipe:
         # Learners on other nodes load the VLA and write Ray Train checkpoints under the stage folder.
         check_shared_storage({"runs_root": cfg.runs_root}, self.learner_inputs())
         if cfg.num_learners > 1 and cfg.preemption.enabled:
-            from clear.platform.preemption import start_rollout_board
+            from clear.rollout.preemption import start_rollout_board
 
             self.board = start_rollout_board()
 

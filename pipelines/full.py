@@ -7,7 +7,7 @@ with ``cluster.address=auto``.
 MLflow: one parent run per pipeline (``full-<identity>``), each stage a nested child run. Stages hand
 over by path: a child run records its outputs as ``output.<name>`` tags and the next stage's input
 key is set from that tag (``Stage.inputs``). Each stage caches by identity
-(``clear/platform/stages.py``): a stage whose identity has verified outputs is reused, appearing as a
+(``clear/runs/stages.py``): a stage whose identity has verified outputs is reused, appearing as a
 child tagged ``reused=true``, ``reused_from=<the FINISHED run>``; ``--force STAGE`` reruns that stage
 (repeatable). A pipeline killed mid-stage and rerun reopens its parent run, reuses the finished stages
 and resumes the unfinished one from its checkpoint, in its own MLflow run. Everything the command
@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from clear.atomic import write_json_atomic
+from clear.cluster import ClusterConfig, connect, shutdown
 from clear.config import (
     ConfigError,
     StageInputError,
@@ -39,10 +40,9 @@ from clear.config import (
     validate_section,
 )
 from clear.envs.drive_env import DriveEnvConfig
-from clear.platform import ClusterConfig, connect, shutdown
-from clear.platform.job_paths import check_stage_paths, resolve_runs_root
-from clear.platform.stages import StageOptions, StageResult, StageRun, stage_identity
-from clear.platform.tracking import Tracker, TrackingConfig, probe_tracking
+from clear.runs.job_paths import check_stage_paths, resolve_runs_root
+from clear.runs.stages import StageOptions, StageResult, StageRun, stage_identity
+from clear.runs.tracking import Tracker, TrackingConfig, probe_tracking
 from pipelines.evaluate import EvaluateConfig, run_evaluate
 from pipelines.finetune import FinetuneConfig, run_finetune
 from pipelines.prep import PrepConfig, run_prep

@@ -39,6 +39,7 @@ import pyarrow.parquet as pq
 import ray
 
 from clear.atomic import write_text_atomic
+from clear.cluster import ClusterConfig, connect, shutdown
 from clear.config import (
     ConfigError,
     config_hash,
@@ -60,12 +61,11 @@ from clear.envs import DriveEnv, DriveEnvConfig, make_env, make_env_config, rout
 from clear.envs.controller import world_to_ego
 from clear.envs.labels import LabelConfig, clean_label_steps, episode_labels
 from clear.envs.language import commentary, random_vqa
-from clear.platform import ClusterConfig, connect, shutdown
-from clear.platform.job_paths import check_stage_paths, resolve_runs_root
-from clear.platform.runs_store import open_store, scrub
-from clear.platform.shared_storage import check_shared_storage
-from clear.platform.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
-from clear.platform.tracking import Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
+from clear.runs.job_paths import check_stage_paths, resolve_runs_root
+from clear.runs.shared_storage import check_shared_storage
+from clear.runs.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
+from clear.runs.store import open_store, scrub
+from clear.runs.tracking import Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 
 if TYPE_CHECKING:  # annotations only: importing it needs nothing of CARLA, but keep prep's imports light
     from clear.envs.carla.env import CarlaDriveEnv
@@ -94,7 +94,7 @@ DATA_VERSION = 2
 class PrepConfig:
     """How much expert driving to record, and where."""
 
-    runs_root: str = "runs"  # the dataset goes to <runs_root>/prep/<identity>/ (clear/platform/stages.py)
+    runs_root: str = "runs"  # the dataset goes to <runs_root>/prep/<identity>/ (clear/runs/stages.py)
     num_routes: int = 16  # training-suite routes to drive (the dataset's size knob)
     val_fraction: float = 0.25  # share of routes held out for validation (split by route)
     max_steps_per_route: int = 300  # policy steps per route at most

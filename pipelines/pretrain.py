@@ -10,7 +10,7 @@ MLflow. The final VLA checkpoint rebuilds its model from the config stored insid
 The run's identity is its config plus the dataset's content hash: it trains in
 ``runs/pretrain/<identity>/`` (Ray Train run ``pretrain-<identity>``), so a changed config or a
 rebuilt dataset starts afresh, a rerun of a finished identity reuses its verified ``vla.pt``, and an
-interrupted one resumes its checkpoint and its MLflow run (``clear/platform/stages.py``).
+interrupted one resumes its checkpoint and its MLflow run (``clear/runs/stages.py``).
 
     python pipelines/pretrain.py [--config pipelines/configs/pretrain.yaml] [--force] [key=value ...]
 """
@@ -27,6 +27,8 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from clear.cluster import ClusterConfig, connect, shutdown
+from clear.cluster.learner_group import check_retention, export_checkpoint_file, fit_learner_group
 from clear.config import (
     ConfigError,
     StageInputError,
@@ -40,12 +42,9 @@ from clear.config import (
 from clear.data.shards import DatasetError, Sample, load_split, load_tokenizer_json, read_manifest, verify_shards
 from clear.envs.open_loop import open_loop_metrics
 from clear.models.vla import VLAConfig
-from clear.platform import ClusterConfig, connect, shutdown
-from clear.platform.job_paths import check_stage_paths, resolve_runs_root
-from clear.platform.learner_group import check_retention, export_checkpoint_file, fit_learner_group
-from clear.platform.runs_store import ensure_local
-from clear.platform.shared_storage import check_shared_storage
-from clear.platform.stages import (
+from clear.runs.job_paths import check_stage_paths, resolve_runs_root
+from clear.runs.shared_storage import check_shared_storage
+from clear.runs.stages import (
     StageOptions,
     StageResult,
     StageRun,
@@ -54,7 +53,8 @@ from clear.platform.stages import (
     identity_config,
     stage_identity,
 )
-from clear.platform.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
+from clear.runs.store import ensure_local
+from clear.runs.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "pretrain.yaml"
 CHECKPOINT_FILE = "vla.pt"

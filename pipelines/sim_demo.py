@@ -18,15 +18,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from clear.atomic import write_json_atomic
+from clear.cluster import ClusterConfig, connect, shutdown
 from clear.config import ConfigError, config_section, parse_stage_args, stage_main, to_dict, validate_section
 from clear.envs import DriveEnv, DriveEnvConfig, DriveEnvFactory, make_env_config
 from clear.envs.recording import record_episode
 from clear.envs.routes import suite_size
 from clear.eval.aggregate import summarize
 from clear.eval.policies import ExpertPolicy
-from clear.eval.results import EpisodeResult
-from clear.platform import ClusterConfig, Pool, SimPoolConfig, build_pool, connect, derive_seed, shutdown
-from clear.platform.episode_runner import EpisodeJob, EpisodeRunner
+from clear.rollout import Pool, SimPoolConfig, build_pool, derive_seed
+from clear.rollout.episode_result import EpisodeResult
+from clear.rollout.episode_runner import EpisodeJob, EpisodeRunner
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "sim_demo.yaml"
 

@@ -29,16 +29,16 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from clear.cluster.connection import connect  # noqa: E402
 from clear.envs import DriveEnvFactory  # noqa: E402
 from clear.envs.drive_env import DriveEnvConfig  # noqa: E402
 from clear.eval.aggregate import paired_difference, summarize  # noqa: E402
 from clear.eval.policies import load_acting_policy  # noqa: E402
-from clear.eval.results import EpisodeResult  # noqa: E402
 from clear.eval.validation import VALIDATION_PROTOCOL, VALIDATION_SUITE, ValidationConfig  # noqa: E402
-from clear.platform import SimPoolConfig  # noqa: E402
-from clear.platform.cluster import connect  # noqa: E402
-from clear.platform.episode_runner import EpisodeRunner  # noqa: E402
-from clear.platform.local_pool import build_pool  # noqa: E402
+from clear.rollout import SimPoolConfig  # noqa: E402
+from clear.rollout.episode_result import EpisodeResult  # noqa: E402
+from clear.rollout.episode_runner import EpisodeRunner  # noqa: E402
+from clear.rollout.local_pool import build_pool  # noqa: E402
 from pipelines import finetune  # noqa: E402
 
 METRICS = {"DS": "driving_score", "RC": "route_completion", "SR": "success_rate"}

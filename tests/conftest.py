@@ -48,7 +48,7 @@ def ray_cluster() -> Iterator[RayTestCluster]:
     import ray
     from ray.cluster_utils import Cluster
 
-    from clear.platform.cluster import ClusterConfig, connect
+    from clear.cluster.connection import ClusterConfig, connect
 
     cluster = Cluster(
         initialize_head=True,

@@ -13,7 +13,7 @@ import pytest
 from clear.config import ConfigError, load_config, to_dict
 from clear.eval.ablation import ablation_markdown, arm_differences, arm_rows, pooled
 from clear.eval.aggregate import summarize
-from clear.eval.results import EpisodeResult
+from clear.rollout.episode_result import EpisodeResult
 from pipelines.ablate import (
     DEFAULT_CONFIG,
     AblateConfig,

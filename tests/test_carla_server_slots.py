@@ -10,7 +10,7 @@ import textwrap
 import pytest
 
 from clear.config import ConfigError
-from clear.envs.carla.env import CarlaBackendConfig
+from clear.envs.carla.config import CarlaBackendConfig
 from clear.envs.carla.server_slots import claim_server_slot
 
 
@@ -35,7 +35,7 @@ def claim_in_subprocess(config: CarlaBackendConfig, then: str) -> subprocess.Pop
     code = textwrap.dedent(
         f"""
         import os, sys, time
-        from clear.envs.carla.env import CarlaBackendConfig
+        from clear.envs.carla.config import CarlaBackendConfig
         from clear.envs.carla.server_slots import claim_server_slot
         slot = claim_server_slot(CarlaBackendConfig(servers_per_host=2, slot_lock_dir={config.slot_lock_dir!r}), 0)
         print(slot.index, flush=True)

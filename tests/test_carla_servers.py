@@ -1,4 +1,4 @@
-"""CARLA server supervision (clear/platform/carla_servers.py) and the infra/carla/ templates, with no CARLA.
+"""CARLA server supervision (clear/cluster/carla_servers.py) and the infra/carla/ templates, with no CARLA.
 
 The servers are a fake: a small Python script (written into tmp_path, run through its shebang as the real
 CarlaUE4.sh would be) that reads ``-carla-rpc-port=P``, records its argv / CUDA_VISIBLE_DEVICES / pid,
@@ -27,8 +27,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from clear.config import ConfigError
-from clear.platform.carla_servers import (
+from clear.cluster.carla_servers import (
     PORTS_PER_SERVER,
     REAP_AFTER_KILL_S,
     CarlaServersConfig,
@@ -38,11 +37,12 @@ from clear.platform.carla_servers import (
     port_in_use,
     server_specs,
 )
+from clear.config import ConfigError
 from clear.sim_link import backoff_delay, server_alive
 
 ROOT = Path(__file__).resolve().parents[1]
 CARLA_INFRA = ROOT / "infra" / "carla"
-LOGGER = "clear.platform.carla_servers"
+LOGGER = "clear.cluster.carla_servers"
 
 FAKE_SERVER = """\
 import json, os, signal, socket, subprocess, sys, time
@@ -496,7 +496,7 @@ def test_cli_reports_a_config_error_from_start_in_one_line(tmp_path, capsys):
             signal.signal(sig, handler)
     assert code == 2
     (line,) = capsys.readouterr().err.splitlines()
-    assert line.startswith("python -m clear.platform.carla_servers: config error: config key 'executable'")
+    assert line.startswith("python -m clear.cluster.carla_servers: config error: config key 'executable'")
 
 
 def test_cli_dry_run_prints_every_command_line(capsys):
@@ -528,7 +528,7 @@ def test_cli_runs_until_sigterm_and_stops_every_server(fake_carla, tmp_path):
     script, state = fake_carla
     base = free_port_block(2, 4)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "clear.platform.carla_servers", "--gpus", "0,1", "--servers-per-gpu", "1"]
+        [sys.executable, "-m", "clear.cluster.carla_servers", "--gpus", "0,1", "--servers-per-gpu", "1"]
         + ["--executable", str(script), "--base-port", str(base), "--log-dir", str(tmp_path / "logs")]
         + ["check_interval_s=0.05", "stop_grace_s=2"],
         cwd=ROOT,
@@ -573,7 +573,7 @@ def test_systemd_unit_runs_the_cli_as_a_non_root_user_with_restart_on_failure(ca
     command_line = shlex.split(service["ExecStart"])
     assert command_line[0].startswith("/")  # systemd wants an absolute path
     at = command_line.index("-m")
-    assert command_line[at + 1] == "clear.platform.carla_servers"
+    assert command_line[at + 1] == "clear.cluster.carla_servers"
     # The unit's arguments are a valid command line for the CLI (parsed and validated by it).
     assert main([*command_line[at + 2 :], "--dry-run"]) == 0
     lines = capsys.readouterr().out.splitlines()

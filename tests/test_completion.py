@@ -16,10 +16,10 @@ from test_rollout import KillingPolicy  # pytest puts tests/ on sys.path (no __i
 
 from clear.config import ConfigError
 from clear.models.acting import VectorPolicy
-from clear.platform import SimPoolConfig, SimulatorPool, derive_seed
-from clear.platform.sampler import RolloutSampler
-from clear.platform.stepper import CollectionConfig
 from clear.rl import MLPActorCritic
+from clear.rl.collector import RolloutSampler
+from clear.rollout import SimPoolConfig, SimulatorPool, derive_seed
+from clear.rollout.stepper import CollectionConfig
 
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
@@ -206,7 +206,7 @@ class StampEnv(gym.Env):
 
 @pytest.mark.parametrize("parallel", [False, True])
 def test_parallel_envs_step_one_calls_envs_concurrently(parallel):
-    from clear.platform.local_pool import LocalSimulatorPool
+    from clear.rollout.local_pool import LocalSimulatorPool
 
     config = SimPoolConfig(num_actors=1, envs_per_actor=2, groups_per_actor=1, backend="local", parallel_envs=parallel)
     with LocalSimulatorPool(config, lambda index: StampEnv()) as pool:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from clear.cluster.connection import ClusterConfig
 from clear.config import (
     ConfigError,
     StageInputError,
@@ -26,8 +27,8 @@ from clear.config import (
     stage_main,
     validate_section,
 )
+from clear.envs.carla.config import CarlaBackendConfig
 from clear.envs.carla.connection import CarlaConnectionConfig
-from clear.envs.carla.env import CarlaBackendConfig
 from clear.envs.controller import ControllerConfig
 from clear.envs.drive_env import DriveEnvConfig, HighwayBackendConfig
 from clear.envs.labels import LabelConfig
@@ -35,12 +36,11 @@ from clear.envs.reward import RewardConfig
 from clear.eval.validation import ValidationConfig
 from clear.models.acting import PolicyConfig
 from clear.models.vla import VLAConfig
-from clear.platform.cluster import ClusterConfig
-from clear.platform.preemption import PreemptionConfig
-from clear.platform.sim_pool import SimPoolConfig
-from clear.platform.stepper import CollectionConfig
-from clear.platform.tracking import TrackingConfig
 from clear.rl.ppo import PPOConfig
+from clear.rollout.preemption import PreemptionConfig
+from clear.rollout.sim_pool import SimPoolConfig
+from clear.rollout.stepper import CollectionConfig
+from clear.runs.tracking import TrackingConfig
 from pipelines import ablate, evaluate, finetune, full, prep, pretrain, sim_demo
 from pipelines.ablate import AblateConfig, AblationConfig, ReproductionConfig
 from pipelines.evaluate import EvaluateConfig, OpenLoopConfig, VideoConfig

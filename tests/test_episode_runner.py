@@ -20,10 +20,10 @@ from gymnasium import spaces
 
 from clear.envs import DriveEnv, DriveEnvFactory, make_env_config
 from clear.envs.suite_eval import run_route
-from clear.eval.results import EpisodeResult
-from clear.platform import LocalSimulatorPool, SimPoolConfig, SimulatorPool
-from clear.platform.episode_runner import EpisodeJob, EpisodeRunner
-from clear.platform.stepper import CollectionConfig
+from clear.rollout import LocalSimulatorPool, SimPoolConfig, SimulatorPool
+from clear.rollout.episode_result import EpisodeResult
+from clear.rollout.episode_runner import EpisodeJob, EpisodeRunner
+from clear.rollout.stepper import CollectionConfig
 
 # Ray workers cannot import this test module (tests/ is not on their path): ship its envs by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])

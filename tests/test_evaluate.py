@@ -20,14 +20,14 @@ from clear.data.shards import read_manifest, write_manifest, write_shard
 from clear.envs import DriveEnv, make_env, make_env_config
 from clear.eval.aggregate import paired_difference, summarize
 from clear.eval.policies import ExpertPolicy, VLAPlanPolicy, load_acting_policy
-from clear.eval.results import EpisodeResult, read_csv
 from clear.eval.tables import closed_loop_markdown, closed_loop_rows, csv_text, differences_markdown
 from clear.models.acting import FrozenVLAPolicy, PolicyConfig, build_actor_critic
 from clear.models.checkpoint import CheckpointError, CheckpointNotFoundError, read_checkpoint
 from clear.models.policies import BASE_PLAN
 from clear.models.policy_checkpoint import save_policy_checkpoint
 from clear.models.synthetic import save_tiny_random_vla, tiny_random_vla
-from clear.platform.tracking import Tracker, TrackingConfig
+from clear.rollout.episode_result import EpisodeResult, read_csv
+from clear.runs.tracking import Tracker, TrackingConfig
 from pipelines.evaluate import DEFAULT_CONFIG, EvaluateConfig, EvaluateRecipe, main, run_evaluate
 from pipelines.finetune import ENV_SETTINGS
 from pipelines.prep import OPEN_LOOP_HORIZONS_S, PrepConfig, drive_route

@@ -1,5 +1,5 @@
 """infra/: the cluster files are valid for the tools that read them, keep the security defaults, and
-hold every bundle the paper-scale configs request (clear/platform/resource_fit.py).
+hold every bundle the paper-scale configs request (clear/cluster/resource_fit.py).
 
 Cheap on purpose: no Ray started, no network, no cluster. The launcher YAML is checked against the
 installed Ray's autoscaler schema and its validate_config; the KubeRay manifests against KubeRay's CRD
@@ -20,8 +20,7 @@ import pytest
 import ray
 import yaml
 
-from clear.config import load_config, to_dict
-from clear.platform.resource_fit import (
+from clear.cluster.resource_fit import (
     Cluster,
     ClusterFileError,
     Demand,
@@ -35,6 +34,7 @@ from clear.platform.resource_fit import (
     prep_demands,
     pretrain_demands,
 )
+from clear.config import load_config, to_dict
 from pipelines.finetune import FinetuneConfig
 from pipelines.full import FullConfig
 from pipelines.prep import PrepConfig
@@ -120,10 +120,10 @@ def test_launcher_and_kuberay_describe_the_same_cluster():
 
 def _supervisor_command(node_type: dict) -> list[str]:
     """The carla_servers command line a node type's setup commands start (its redirections dropped)."""
-    (line,) = [c for c in node_type["worker_setup_commands"] if "clear.platform.carla_servers" in c]
+    (line,) = [c for c in node_type["worker_setup_commands"] if "clear.cluster.carla_servers" in c]
     words = shlex.split(line)
     words = words[: next(i for i, w in enumerate(words) if w.startswith(">"))]
-    assert words[:3] == ["setsid", "nohup", "python"] and words[3:5] == ["-m", "clear.platform.carla_servers"]
+    assert words[:3] == ["setsid", "nohup", "python"] and words[3:5] == ["-m", "clear.cluster.carla_servers"]
     return words[5:]
 
 
@@ -144,8 +144,8 @@ def test_the_carla_launcher_is_the_base_cluster_plus_carla_on_the_simulator_node
 def test_the_carla_launchers_servers_are_the_ones_the_env_and_the_fit_check_expect(tmp_path, capsys):
     """The supervisor's command line parses (as the CLI parses it) into one server per env slot: as many
     as a node's GPUs x 2, on the ports CarlaDriveEnv connects to; the paper pipeline on CARLA then fits."""
-    from clear.envs.carla.env import CarlaBackendConfig
-    from clear.platform.carla_servers import _build_parser, load_cli_config, main
+    from clear.cluster.carla_servers import _build_parser, load_cli_config, main
+    from clear.envs.carla.config import CarlaBackendConfig
 
     simulators = _yaml(LAUNCHER_CARLA)["available_node_types"]["simulator_v100"]
     args = _supervisor_command(simulators)
@@ -226,7 +226,7 @@ def test_kuberay_resources_string_is_read_as_the_operator_reads_it():
     group = manifest["spec"]["workerGroupSpecs"][1]
     group["rayStartParams"]["resources"] = '"{\\"learner\\": 8}"'  # KubeRay samples' shell-escaped form
     del group["rayStartParams"]["num-gpus"]  # the operator then takes nvidia.com/gpu from the limits
-    from clear.platform.resource_fit import kuberay_cluster
+    from clear.cluster.resource_fit import kuberay_cluster
 
     assert kuberay_cluster(manifest).workers[1].resources == {"CPU": 180, "GPU": 8, "learner": 8}
 
@@ -339,7 +339,7 @@ def test_cluster_files_with_impossible_declarations_are_refused_by_key():
 
 
 def test_command_line_check_exits_nonzero_on_a_config_that_does_not_fit(capsys):
-    from clear.platform.resource_fit import main
+    from pipelines.fit_check import main
 
     config = ["--cluster", str(LAUNCHER), "--config", str(FULL_PAPER)]
     assert main(config) == 0

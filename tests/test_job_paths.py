@@ -1,4 +1,4 @@
-"""The path rule for Ray jobs (clear/platform/job_paths.py); the real `ray job submit` is in test_services.py."""
+"""The path rule for Ray jobs (clear/runs/job_paths.py); the real `ray job submit` is in test_services.py."""
 
 import json
 from pathlib import Path
@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from clear.config import ConfigError
-from clear.platform.job_paths import (
+from clear.runs.job_paths import (
     JOB_CONFIG_ENV_VAR,
     check_job_paths,
     in_ray_working_dir_copy,
@@ -15,7 +15,7 @@ from clear.platform.job_paths import (
     resolve_runs_root,
     running_as_ray_job,
 )
-from clear.platform.runs_store import check_runs_root
+from clear.runs.store import check_runs_root
 
 JOB_ENV = {JOB_CONFIG_ENV_VAR: json.dumps({"runtime_env": {}, "metadata": {"job_submission_id": "raysubmit_abc"}})}
 RAY_COPY = "/tmp/ray/session_2026/runtime_resources/working_dir_files/_ray_pkg_0123abcd"

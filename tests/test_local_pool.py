@@ -16,14 +16,7 @@ from gymnasium import spaces
 
 from clear.config import ConfigError
 from clear.envs import DriveEnvFactory, make_env_config
-from clear.platform import (
-    LocalSimulatorPool,
-    SimPoolConfig,
-    SimulatorPool,
-    StepBatch,
-    build_pool,
-    derive_seed,
-)
+from clear.rollout import LocalSimulatorPool, SimPoolConfig, SimulatorPool, StepBatch, build_pool, derive_seed
 
 # Ray workers cannot import this test module (tests/ is not on their path): ship its envs by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])

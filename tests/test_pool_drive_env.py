@@ -6,7 +6,7 @@ import signal
 import numpy as np
 
 from clear.envs import DriveEnvFactory, make_env_config
-from clear.platform import SimPoolConfig, SimulatorPool
+from clear.rollout import SimPoolConfig, SimulatorPool
 
 
 def _pool():

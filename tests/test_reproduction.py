@@ -20,7 +20,7 @@ from clear.eval.reproduction import (
     reproduction_record,
     scaling,
 )
-from clear.eval.results import EpisodeResult
+from clear.rollout.episode_result import EpisodeResult
 
 SUITES = ("longest6", "bench2drive")
 

@@ -13,11 +13,11 @@ import torch
 from gymnasium import spaces
 
 from clear.models.acting import VectorPolicy
-from clear.platform import SimPoolConfig, SimulatorPool, derive_seed
-from clear.platform.preemption import PreemptionConfig, StragglerCheck, start_rollout_board
-from clear.platform.sampler import RolloutSampler
 from clear.rl import MLPActorCritic, PPOConfig, RolloutBuffer, ppo_update
 from clear.rl.buffer import Batch
+from clear.rl.collector import RolloutSampler
+from clear.rollout import SimPoolConfig, SimulatorPool, derive_seed
+from clear.rollout.preemption import PreemptionConfig, StragglerCheck, start_rollout_board
 
 # Ray workers cannot import this test module (tests/ is not on their path): ship its envs by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])

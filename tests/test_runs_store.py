@@ -1,4 +1,4 @@
-"""An object-store runs_root (clear/platform/runs_store.py) against a real S3 API: moto's server on loopback.
+"""An object-store runs_root (clear/runs/store.py) against a real S3 API: moto's server on loopback.
 
 Each test gets its own bucket prefix, so its cache folder (named after the URI) is its own too. "Another
 node" is a second cache folder (``CLEAR_CACHE_DIR``) or the cache wiped: all it shares with the first is
@@ -17,7 +17,8 @@ import pytest
 
 from clear.config import StageInputError, load_config
 from clear.data.shards import sha256_file
-from clear.platform.runs_store import (
+from clear.runs.stages import StageOptions, StageRun
+from clear.runs.store import (
     COMPLETE_FILE,
     RunsStore,
     StoreMismatchError,
@@ -26,8 +27,7 @@ from clear.platform.runs_store import (
     redact,
     scrub,
 )
-from clear.platform.stages import StageOptions, StageRun
-from clear.platform.tracking import Tracker, TrackingConfig
+from clear.runs.tracking import Tracker, TrackingConfig
 
 
 @pytest.fixture(scope="module")

@@ -422,7 +422,7 @@ def test_the_screenshot_script_renders_every_run_with_parents_expanded(services,
     assert struct.unpack(">II", header[16:24]) == (1600, 900)
 
 
-# --- the path rule inside a Ray job (clear/platform/job_paths.py) --------------------------------------
+# --- the path rule inside a Ray job (clear/runs/job_paths.py) --------------------------------------
 
 
 def submit_refused(services: Services, overrides: list[str], timeout: float = 240) -> str:

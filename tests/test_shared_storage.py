@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from clear.config import ConfigError
-from clear.platform.runs_store import cache_folder
-from clear.platform.shared_storage import MARKER_PREFIX, check_shared_storage
+from clear.runs.shared_storage import MARKER_PREFIX, check_shared_storage
+from clear.runs.store import cache_folder
 
 NODES = [{"NodeID": "a" * 56, "NodeManagerAddress": "10.0.0.1"}, {"NodeID": "b" * 56, "NodeManagerAddress": "10.0.0.7"}]
 
@@ -59,7 +59,7 @@ def test_shared_paths_pass_and_storage_uris_are_not_probed(tmp_path):
 
 
 def test_inputs_in_an_object_store_runs_roots_cache_are_not_probed(tmp_path):
-    # Each node fetches them from the store itself (clear/platform/runs_store.py ensure_local).
+    # Each node fetches them from the store itself (clear/runs/store.py ensure_local).
     asked: list[list[str]] = []
     runs_root = "s3://bucket/clear/runs"  # not opened: no region lookup, no network
     dataset = cache_folder(runs_root) / "prep" / "0123456789ab"

@@ -18,12 +18,12 @@ import ray
 import ray.cloudpickle
 from gymnasium import spaces
 
+from clear.cluster.connection import ClusterConfig
 from clear.config import ConfigError, load_config
-from clear.platform.cluster import ClusterConfig
-from clear.platform.sim_host import EnvsNotReset, MissingExpertError, SimulatorHost, derive_seed, gcs_actor_field
-from clear.platform.sim_pool import SimPoolConfig, SimulatorPool
-from clear.platform.sim_recovery import SimulatorUnavailable
-from clear.platform.step_batch import LostEpisode, StepBatch
+from clear.rollout.sim_host import EnvsNotReset, MissingExpertError, SimulatorHost, derive_seed, gcs_actor_field
+from clear.rollout.sim_pool import SimPoolConfig, SimulatorPool
+from clear.rollout.sim_recovery import SimulatorUnavailable
+from clear.rollout.step_batch import LostEpisode, StepBatch
 from clear.sim_link import SimulatorLost
 
 # Ray workers cannot import this test module (tests/ is not on their path): ship its envs by value.

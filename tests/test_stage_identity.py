@@ -25,7 +25,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from clear.config import load_config
-from clear.platform.stages import (
+from clear.runs.stages import (
     COMPLETE_FILE,
     LATEST,
     StageBusyError,
@@ -34,7 +34,7 @@ from clear.platform.stages import (
     identity_config,
     stage_identity,
 )
-from clear.platform.tracking import PARENT_TAG, MetricBuffer, Tracker, TrackingConfig
+from clear.runs.tracking import PARENT_TAG, MetricBuffer, Tracker, TrackingConfig
 from pipelines import full, pretrain
 from pipelines.finetune import DEFAULT_CONFIG as FINETUNE_CONFIG
 from pipelines.finetune import FinetuneConfig
@@ -94,8 +94,8 @@ def test_identity_counts_what_a_stage_computes_not_where_or_how_it_runs():
 # -- the run folder: lock, resume, reuse, rebuild (no Ray) ------------------------------------------------
 HOLDER = """
 import sys
-from clear.platform.stages import StageRun
-from clear.platform.tracking import Tracker, TrackingConfig
+from clear.runs.stages import StageRun
+from clear.runs.tracking import Tracker, TrackingConfig
 root = sys.argv[1]
 stage = StageRun(root + "/runs", "demo", "abc123", Tracker(TrackingConfig(tracking_uri=f"sqlite:///{root}/mlflow.db",
                  artifact_root=root + "/art")))

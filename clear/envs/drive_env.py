@@ -28,7 +28,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from clear.config import ConfigError, config_section, describe_config_error, validate_section
 from clear.envs.camera import EGO_COLOR, WAYPOINT_COLORS, BevCamera
-from clear.envs.carla.env import CarlaBackendConfig
+from clear.envs.carla.config import CarlaBackendConfig
 from clear.envs.controller import (
     ControllerConfig,
     WaypointController,

@@ -22,7 +22,7 @@ import numpy as np
 from clear.envs.drive_env import DriveEnv, make_env_config
 from clear.envs.routes import suite_route_ids
 from clear.eval.aggregate import summarize
-from clear.eval.results import EpisodeResult
+from clear.rollout.episode_result import EpisodeResult
 
 Policy = Callable[[DriveEnv, dict], np.ndarray]
 

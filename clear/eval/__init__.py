@@ -17,7 +17,7 @@ from clear.eval.aggregate import (
     seed_spread,
     summarize,
 )
-from clear.eval.results import EpisodeResult, RouteKey, read_csv, write_csv
+from clear.rollout.episode_result import EpisodeResult, RouteKey, read_csv, write_csv
 
 __all__ = [
     "TABLE_METRICS",

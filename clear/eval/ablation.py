@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from clear.eval.aggregate import paired_difference, seed_spread, summarize
-from clear.eval.results import EpisodeResult
 from clear.eval.tables import fmt, markdown_table
+from clear.rollout.episode_result import EpisodeResult
 
 # The ablation tables' columns (the paper reports DS, SR and RC for both ablations).
 ABLATION_METRICS = ("driving_score", "success_rate", "route_completion")

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from clear.eval.results import EpisodeResult, RouteKey
+from clear.rollout.episode_result import EpisodeResult, RouteKey
 
 # Table number -> (episode metric it averages, scale): the rates are percentages of boolean outcomes.
 TABLE_METRICS: dict[str, tuple[str, float]] = {

@@ -23,7 +23,7 @@ from clear.config import ConfigError
 from clear.envs.drive_env import DriveEnvConfig
 from clear.envs.routes import FAMILIES, route_family, suite_size
 from clear.eval.aggregate import summarize
-from clear.platform.episode_runner import ActingPolicy, EpisodeJob, EpisodeRunner
+from clear.rollout.episode_runner import ActingPolicy, EpisodeJob, EpisodeRunner
 
 VALIDATION_SUITE = "validation"
 VALIDATION_PROTOCOL = "leaderboard"  # the evaluation suites' episode rules: the curve predicts the table
@@ -92,8 +92,8 @@ def drive_validation(policy: ActingPolicy, env: DriveEnvConfig, config: Validati
     """Drive the mini-suite with ``policy`` acting deterministically; ``val/*`` metrics for MLflow."""
     # Imported here: the pool module pulls in Ray, which the module's config users do not need.
     from clear.envs import DriveEnvFactory
-    from clear.platform import SimPoolConfig
-    from clear.platform.local_pool import LocalSimulatorPool
+    from clear.rollout import SimPoolConfig
+    from clear.rollout.local_pool import LocalSimulatorPool
 
     env = replace(env, suite=VALIDATION_SUITE, protocol=VALIDATION_PROTOCOL, route_id=None)
     envs = min(config.envs, config.routes * config.seeds)

@@ -19,13 +19,13 @@ growing by ``backoff_factor`` per retry, capped at ``backoff_max_s``), logging e
 ``SimulatorLost`` after ``retries`` retries. ``tick`` never retries: a tick that timed out may or may not
 have advanced the world, so the episode in flight is gone and ``SimulatorLost`` is raised at once.
 
-``SimulatorLost`` reaches the simulator pool as a crashed actor: ``clear.platform.sim_recovery`` reports
+``SimulatorLost`` reaches the simulator pool as a crashed actor: ``clear.rollout.sim_recovery`` reports
 that actor's episodes lost, kills it so that Ray restarts it (its envs connect again with back-off), and
 raises ``SimulatorUnavailable`` if the restarted actor's server is still gone.
 
 Traffic Manager. CARLA's Traffic Manager runs inside the client process and binds its own TCP port on the
 client host (CARLA's default 8000), so every client process on one host needs its own
-``traffic_manager_port``; with ``clear.platform.carla_servers``' default ``port_stride`` 4 each server's
+``traffic_manager_port``; with ``clear.cluster.carla_servers``' default ``port_stride`` 4 each server's
 rpc+3 port is free for that. This module only carries and validates the setting.
 
 ``server_alive`` is a cheap reachability probe (a plain TCP connect), not a health check: see its doc.

@@ -1,7 +1,7 @@
 """Which CARLA server of its host an env talks to: a claim on the host, not a global env index.
 
 Why: every simulator host runs ``servers_per_host`` CARLA servers on ports ``port + k * port_stride``
-(``clear.platform.carla_servers``), one env per server. Ray places simulator actors wherever the ``sim``
+(``clear.cluster.carla_servers``), one env per server. Ray places simulator actors wherever the ``sim``
 resource allows, so the global env index does not say which servers of a host are free: with 8 servers
 per host and 2 envs per actor, actors 0 and 4 on one host would both map env index i to server i % 8.
 So each env claims a free slot of its own host: an exclusive, non-blocking ``flock`` on one lock file per
@@ -24,7 +24,7 @@ from clear.config import ConfigError
 from clear.envs.carla.connection import CarlaConnectionConfig
 
 if TYPE_CHECKING:
-    from clear.envs.carla.env import CarlaBackendConfig
+    from clear.envs.carla.config import CarlaBackendConfig
 
 
 @dataclass

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from clear.config import ConfigError
-from clear.platform.runs_store import cache_folder, uri_scheme
+from clear.runs.store import cache_folder, uri_scheme
 
 MARKER_PREFIX = ".clear-shared-storage-"
 # (node id, paths) -> for each path, whether that node sees it. The default runs a task on the node.

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from clear.platform.sim_host import StepReply
+from clear.rollout.sim_host import StepReply
 
 
 @dataclass

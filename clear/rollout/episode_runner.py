@@ -5,7 +5,7 @@ env of the pool takes the next job from the queue (``reset_envs`` with the job's
 ``options={"route_id": ...}``), is stepped until its episode ends (the pool runs with autoreset off, so
 the final step returns the episode's metrics and the env waits), yields one ``EpisodeResult``, then takes
 the next job or goes idle (a ``None`` action). Steps run through the one stepping loop
-(``clear.platform.stepper``): double-buffered over lanes of the pool's groups by default, or on whichever
+(``clear.rollout.stepper``): double-buffered over lanes of the pool's groups by default, or on whichever
 groups are ready (``collection.mode="completion"``), with one ``encode`` / ``act`` call per step of a set
 of groups for all of their envs that have a job.
 
@@ -14,7 +14,7 @@ A job whose episode is lost to a simulator crash (``StepBatch.lost``) goes back 
 Results come back one per job, in job order; with a deterministic policy a job's result depends on its
 route, seed and policy only, not on which env drove it or when.
 
-Policy protocol (as ``clear.platform.sampler.RolloutPolicy``, acting with ``deterministic``):
+Policy protocol (as ``clear.rl.collector.RolloutPolicy``, acting with ``deterministic``):
 ``encode(observations) -> features``, ``act(features, deterministic) -> (actions, logprobs, values)``,
 ``env_actions(features, actions) -> list``. A policy declaring ``observes = "expert_action"`` (the
 privileged expert) is handed each env's ``info["expert_action"]`` instead of its observation; the runner
@@ -32,10 +32,10 @@ from typing import Any, Protocol
 
 import torch
 
-from clear.eval.results import IDENTITY_KEYS, EpisodeResult
-from clear.platform.local_pool import Pool
-from clear.platform.step_batch import StepBatch
-from clear.platform.stepper import CollectionConfig, ReadyStepper, Stepper, build_stepper
+from clear.rollout.episode_result import IDENTITY_KEYS, EpisodeResult
+from clear.rollout.local_pool import Pool
+from clear.rollout.step_batch import StepBatch
+from clear.rollout.stepper import CollectionConfig, ReadyStepper, Stepper, build_stepper
 
 log = logging.getLogger(__name__)
 

@@ -2,12 +2,12 @@
 
 Why: at the paper's scale every V100 runs two CARLA servers, and the simulator actor on that GPU drives
 its envs through them. A CARLA server crashes (Unreal segfaults, GPU resets, OOM kills) or stops
-answering; the simulator pool then loses the episodes in flight (``clear.platform.sim_recovery``) and
+answering; the simulator pool then loses the episodes in flight (``clear.rollout.sim_recovery``) and
 needs a fresh server on the same port to reset onto. ``CarlaServerSupervisor`` is that node-local
 guarantee: it starts ``servers_per_gpu`` servers on every GPU listed, each on its own port block,
 health-checks them, restarts a dead or unresponsive one with capped exponential back-off, and gives up
 (so that systemd or whoever runs it notices) once one restarts too often. ``python -m
-clear.platform.carla_servers`` runs it in the foreground until SIGTERM (``infra/carla/``: a systemd
+clear.cluster.carla_servers`` runs it in the foreground until SIGTERM (``infra/carla/``: a systemd
 unit, and the autossh tunnel for CARLA hosts outside the Ray cluster).
 
 Port layout. Server ``i`` (GPU-major: the servers of ``gpus[0]`` first) gets the rpc port
@@ -696,7 +696,7 @@ def _parse_gpus(text: str) -> list[int]:
 
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m clear.platform.carla_servers",
+        prog="python -m clear.cluster.carla_servers",
         description="Run N CARLA servers per GPU on distinct ports and keep them alive until SIGTERM.",
     )
     parser.add_argument("--config", default=None, help="YAML file with CarlaServersConfig keys")

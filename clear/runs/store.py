@@ -2,7 +2,7 @@
 folders published to the store and mirrored in a cache on each node.
 
 Why a cache and not the store itself: a stage folder needs a POSIX file system while its stage runs (the
-``flock`` and atomic renames of ``clear.platform.stages``, torch and parquet writing files), which object
+``flock`` and atomic renames of ``clear.runs.stages``, torch and parquet writing files), which object
 stores do not offer. So every stage works in ``<cache>/<stage>/<identity>/`` on its node, exactly as under
 a local ``runs_root``, and the store holds the published copy every node reaches:
 

@@ -19,7 +19,7 @@ Layout, ``<runs_root>/<stage>/<identity>/``:
 
 An object-store ``runs_root`` (``s3://...``): the same layout in this node's cache of the store, each
 completed folder published there and fetched from there by a node that lacks it
-(``clear.platform.runs_store``); Ray Train's storage is in the store.
+(``clear.runs.store``); Ray Train's storage is in the store.
 
 ``<runs_root>/<stage>/latest`` is a relative symlink to the identity that last completed or was reused
 (replaced atomically), so ``runs/pretrain/latest/vla.pt`` is always a finished checkpoint.
@@ -85,7 +85,7 @@ from mlflow.exceptions import MlflowException
 from clear.atomic import write_json_atomic
 from clear.config import StageInputError
 from clear.data.shards import sha256_file
-from clear.platform.runs_store import (
+from clear.runs.store import (
     COMPLETE_FILE,
     TRAIN_STORAGE,
     StoreMismatchError,
@@ -93,7 +93,7 @@ from clear.platform.runs_store import (
     open_store,
     scrub,
 )
-from clear.platform.tracking import PARENT_TAG, Tracker
+from clear.runs.tracking import PARENT_TAG, Tracker
 
 IDENTITY_LENGTH = 12  # hex digits: folder names stay short, collisions stay out of reach (48 bits)
 IDENTITY_VERSION = 1  # bump when what goes into an identity changes, so old folders are not reused

@@ -2,8 +2,8 @@
 
 Why: unit tests and a laptop evaluation should drive envs through the same engine as a stage, without
 starting a Ray cluster. ``LocalSimulatorPool`` hosts one ``SimulatorHost`` per "actor" in this process and
-keeps the Ray pool's layout (``clear.platform.pool_layout``), seeding (``derive_seed``), episode-id
-bookkeeping and ``StepBatch`` rows (``clear.platform.step_batch``), so a consumer sees the same rows from
+keeps the Ray pool's layout (``clear.rollout.pool_layout``), seeding (``derive_seed``), episode-id
+bookkeeping and ``StepBatch`` rows (``clear.rollout.step_batch``), so a consumer sees the same rows from
 either pool for the same seeds. ``submit_step`` runs the step at once (there is no other process to
 overlap with); ``wait`` then has every submitted group ready. There is no crash recovery: an env's
 exception propagates to the caller.
@@ -17,10 +17,10 @@ import os
 from collections.abc import Sequence
 from typing import Any
 
-from clear.platform.pool_layout import PoolLayout
-from clear.platform.sim_host import EnvFactory, SimulatorHost, StepReply, derive_seed
-from clear.platform.sim_pool import SimPoolConfig, SimulatorPool
-from clear.platform.step_batch import EpisodeBook, Rows, StepBatch
+from clear.rollout.pool_layout import PoolLayout
+from clear.rollout.sim_host import EnvFactory, SimulatorHost, StepReply, derive_seed
+from clear.rollout.sim_pool import SimPoolConfig, SimulatorPool
+from clear.rollout.step_batch import EpisodeBook, Rows, StepBatch
 
 LOCAL_NODE = "local"  # placement() of an in-process "actor"
 

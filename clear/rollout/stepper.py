@@ -21,7 +21,7 @@ groups at once (one batched encode). Two modes choose those sets (``CollectionCo
 
 Both modes return with nothing in flight: a consumer that stops a group (leaves it out of ``actions``)
 still gets the rows of the step it had in flight. Lost episodes need nothing here: the pool reports them
-as ``StepBatch.lost`` rows (``clear.platform.sim_recovery``), which the consumer drops or re-queues.
+as ``StepBatch.lost`` rows (``clear.rollout.sim_recovery``), which the consumer drops or re-queues.
 """
 
 from __future__ import annotations
@@ -32,8 +32,8 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from clear.config import ConfigError
-from clear.platform.local_pool import Pool
-from clear.platform.step_batch import StepBatch
+from clear.rollout.local_pool import Pool
+from clear.rollout.step_batch import StepBatch
 
 MODES = ("sync", "completion")
 

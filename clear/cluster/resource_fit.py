@@ -15,7 +15,7 @@ Stages run one after another (each releases its actors before the next starts), 
 checked on its own; within a stage every bundle must fit at once (finetune's simulators and learners
 run together, and Ray Train reserves all learners in one placement group).
 
-    python -m clear.platform.resource_fit --cluster infra/ray-cluster.yaml --config infra/full_paper.yaml
+    python -m clear.cluster.resource_fit --cluster infra/ray-cluster.yaml --config infra/full_paper.yaml
 
 Not modelled: memory and object-store memory, GPU memory, and anything Ray itself starts (the Ray
 Train controller and the job's driver ask for 0 CPUs).
@@ -24,7 +24,6 @@ Train controller and the job's driver ask for 0 CPUs).
 from __future__ import annotations
 
 import json
-import sys
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -119,7 +118,7 @@ def _carla_servers(env: Any) -> int:
 def simulator_demand(name: str, pool: Any, simulator_resource: str, env: Any = None) -> Demand | None:
     """The actors of a ``SimPoolConfig`` as ``SimulatorPool.__init__`` requests them (None: in-process pool);
     ``env``, the stage's ``DriveEnvConfig``, tells whether each of an actor's envs needs a CARLA server."""
-    from clear.platform.sim_pool import actor_resources
+    from clear.rollout.sim_pool import actor_resources
 
     if pool.backend != "ray":
         return None  # backend=local steps the envs in the caller's process: nothing to place
@@ -131,7 +130,7 @@ def simulator_demand(name: str, pool: Any, simulator_resource: str, env: Any = N
 
 def learner_demand(name: str, num_workers: int, use_gpu: bool, cpus_per_worker: float, learner_resource: str) -> Demand:
     """Ray Train workers as ``fit_learner_group`` requests them: {CPU, learner tag: 1} (+ 1 GPU with use_gpu)."""
-    from clear.platform.learner_group import learner_resources
+    from clear.cluster.learner_group import learner_resources
 
     return Demand(
         name,
@@ -411,33 +410,3 @@ def _why(demand: Demand, cluster: Cluster) -> str:
 def check_stages(stages: Mapping[str, Sequence[Demand]], cluster: Cluster) -> dict[str, FitReport]:
     """``check_fit`` for each stage on its own (stages run one after another)."""
     return {stage: check_fit(stage, demands, cluster) for stage, demands in stages.items()}
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``--cluster FILE`` plus a pipelines/full.py command line (``--config FILE`` and key=value ...)."""
-    import argparse
-
-    from clear.config import ConfigError, load_config
-
-    parser = argparse.ArgumentParser(description="Check that a pipeline config's bundles fit a cluster file")
-    parser.add_argument("--cluster", required=True, help="Ray launcher YAML or KubeRay RayCluster manifest")
-    parser.add_argument("--config", default=None, help="pipelines/full.py config (YAML)")
-    parser.add_argument("overrides", nargs="*", help="key=value config overrides")
-    args = parser.parse_args(argv)
-    # Imported here: pipelines/ builds on clear/, not the other way round; only this command needs it.
-    from pipelines.full import DEFAULT_CONFIG, FullConfig
-
-    try:
-        config = load_config(FullConfig, args.config or DEFAULT_CONFIG, args.overrides)
-        cluster = load_cluster(args.cluster)
-    except (ConfigError, ClusterFileError) as error:
-        print(f"resource_fit: {error}", file=sys.stderr)
-        return 2
-    reports = check_stages(pipeline_demands(config), cluster)
-    for report in reports.values():
-        print(report.describe())
-    return 0 if all(r.ok for r in reports.values()) else 1
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -27,7 +27,7 @@ def check_retention(keep_checkpoints: int | None) -> None:
 
 def learner_resources(cpus_per_worker: float, learner_resource: str) -> dict[str, float]:
     """Each Ray Train worker's ``resources_per_worker`` (``use_gpu`` adds 1 GPU to it); also what
-    ``clear.platform.resource_fit`` packs onto a cluster's nodes, so the two cannot drift apart."""
+    ``clear.cluster.resource_fit`` packs onto a cluster's nodes, so the two cannot drift apart."""
     return {"CPU": cpus_per_worker, learner_resource: 1}
 
 

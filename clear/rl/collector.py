@@ -2,7 +2,7 @@
 
 Why: in the paper's pipeline each learner drives its own simulators. The policy (frozen VLA + a small
 actor-critic) runs on the learner, the envs on simulator nodes. Two ways to keep the simulators busy
-(``CollectionConfig.mode``, ``clear.platform.stepper``):
+(``CollectionConfig.mode``, ``clear.rollout.stepper``):
 
 * ``sync``: the learner's pool groups form ``rollout_groups`` lanes (default 2) that alternate: while
   the policy computes actions for lane A, lane B's simulators are stepping, and the reverse. Every group
@@ -48,10 +48,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from clear.platform.local_pool import Pool
-from clear.platform.step_batch import StepBatch
-from clear.platform.stepper import CollectionConfig, build_stepper
 from clear.rl.buffer import Batch, Obs, ObsSpec, RolloutBuffer, map_obs
+from clear.rollout.local_pool import Pool
+from clear.rollout.step_batch import StepBatch
+from clear.rollout.stepper import CollectionConfig, build_stepper
 
 # The feature type a policy's encode returns and its act/value/env_actions take (a tensor, or a dict of them).
 ObsT = TypeVar("ObsT", bound=Obs)

@@ -27,18 +27,16 @@ import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import ray
 from ray.exceptions import ActorDiedError, ActorUnavailableError, GetTimeoutError, RayActorError
 
-from clear.platform.pool_layout import PoolLayout
-from clear.platform.sim_host import EnvsNotReset, derive_seed, gcs_actor_field
-from clear.platform.step_batch import EpisodeBook, LostEpisode, Rows
+from clear.rollout.pool_config import SimPoolConfig
+from clear.rollout.pool_layout import PoolLayout
+from clear.rollout.sim_host import EnvsNotReset, derive_seed, gcs_actor_field
+from clear.rollout.step_batch import EpisodeBook, LostEpisode, Rows
 from clear.sim_link import SimulatorLost
-
-if TYPE_CHECKING:
-    from clear.platform.sim_pool import SimPoolConfig
 
 log = logging.getLogger(__name__)
 

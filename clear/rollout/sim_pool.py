@@ -1,19 +1,19 @@
 """The Ray simulator pool: batched env actors pinned to simulator nodes, stepped in parallel.
 
 Why: simulators (highway-env locally, CARLA at scale) run on their own nodes, selected by a Ray custom
-resource tag, while the learner runs elsewhere. Each ``SimulatorActor`` (``clear.platform.sim_host``)
+resource tag, while the learner runs elsewhere. Each ``SimulatorActor`` (``clear.rollout.sim_host``)
 hosts K gymnasium envs so that one remote call steps several envs, amortising Ray's per-call cost (the
 target is <= 5% overhead over raw env stepping). An actor's envs are split into ``groups_per_actor``
 groups stepped by separate calls, so that an actor always has the next group's call queued while the
 driver handles the previous reply (double-buffering: half its simulators step while the other half waits
 for actions). ``SimulatorPool`` fans calls out to every actor, gathers the replies, and turns simulator
 crashes (segfaults, OOM kills, node loss, hangs) into typed ``LostEpisode`` events instead of hangs or
-opaque Ray errors (``clear.platform.sim_recovery``). ``clear.platform.local_pool`` is the same interface
+opaque Ray errors (``clear.rollout.sim_recovery``). ``clear.rollout.local_pool`` is the same interface
 in-process, without Ray.
 
 Conventions (shared by both pools):
 
-* Layout: env indexing is actor-major and groups are contiguous (``clear.platform.pool_layout``).
+* Layout: env indexing is actor-major and groups are contiguous (``clear.rollout.pool_layout``).
 * Autoreset (``SimPoolConfig.autoreset``, on by default) is gymnasium's "same-step" mode: when a step
   ends an episode, the actor resets that env at once. ``reward``/``terminated``/``truncated`` are those of
   the final transition, ``obs`` is the *first observation of the next episode*, and ``info`` is the reset
@@ -24,7 +24,7 @@ Conventions (shared by both pools):
   seeds it is given; the n-th autoreset after an explicit reset uses ``derive_seed(that seed, n)``. Every
   reset info carries the seed used under ``info["episode_seed"]``. Same seeds (and same crash pattern) ->
   same episodes.
-* Episode ids: see ``clear.platform.step_batch`` (0 after the first reset, +1 on every reset).
+* Episode ids: see ``clear.rollout.step_batch`` (0 after the first reset, +1 on every reset).
 * Lost episodes: if an actor dies or hangs mid-step, its in-flight episodes are gone. The pool waits for
   Ray to restart it (``max_restarts``), resets its envs, and reports one ``LostEpisode`` per env; those
   rows have ``lost=True``, ``new_episode=True``, a fresh reset observation, reward 0 and no termination
@@ -40,85 +40,23 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import ray
 from ray.exceptions import ActorUnavailableError, GetTimeoutError, RayActorError
 
 from clear.config import ConfigError
-from clear.platform.sim_host import EnvFactory, SimulatorActor, derive_seed
-from clear.platform.sim_recovery import ActorRecovery, SimulatorUnavailable, _Call, _Failure
-from clear.platform.step_batch import EpisodeBook, Rows, StepBatch
+from clear.rollout.pool_config import SimPoolConfig
+from clear.rollout.sim_host import EnvFactory, SimulatorActor, derive_seed
+from clear.rollout.sim_recovery import ActorRecovery, SimulatorUnavailable, _Call, _Failure
+from clear.rollout.step_batch import EpisodeBook, Rows, StepBatch
 
 log = logging.getLogger(__name__)
-
-BACKENDS = ("ray", "local")
-
-
-@dataclass
-class SimPoolConfig:
-    """How many simulator actors to run, what each needs, and how crashes are handled."""
-
-    # Number of simulator actors (processes).
-    num_actors: int = 1
-    # Envs hosted by each actor.
-    envs_per_actor: int = 2
-    # Contiguous groups an actor's envs are split into, each stepped by its own remote call, so that one
-    # group steps while the driver handles the other's reply (1: one call steps all of an actor's envs).
-    groups_per_actor: int = 2
-    # Amount of the simulator resource tag each actor requires (pins actors to simulator nodes).
-    simulator_resource_per_actor: float = 1.0
-    # CPUs reserved per actor.
-    num_cpus_per_actor: float = 1.0
-    # GPUs reserved per actor (CARLA renders on a GPU; 0.5 packs two simulators per GPU, as in the paper).
-    num_gpus_per_actor: float = 0.0
-    # How often Ray restarts a crashed actor (-1: forever); past that the pool raises SimulatorUnavailable.
-    max_restarts: int = 3
-    # Longest wait for one batched step; a slower actor is treated as hung, killed and restarted.
-    step_timeout_s: float = 120.0
-    # Longest wait for an actor to be (re)started and reset (simulator start-up, e.g. CARLA, is slow).
-    restart_timeout_s: float = 300.0
-    # Where the simulators run: "ray" (sim-tagged actors, crash recovery; stages use it) or "local" (in this
-    # process, no Ray: unit tests and a laptop evaluation; the resource and restart keys do not apply).
-    backend: str = "ray"
-    # Reset an env as soon as its episode ends (same-step); off, the env waits for reset_envs (episode runner).
-    autoreset: bool = True
-    # Step an actor's envs concurrently: its groups' calls run in parallel (a threaded Ray actor,
-    # max_concurrency = groups_per_actor) and the envs of one call in threads. For envs that wait on a
-    # simulator server (CARLA: two servers per actor, one group each, so neither waits for the other's
-    # step); highway-env steps in Python under the GIL and gains nothing from it.
-    parallel_envs: bool = False
-
-    def validate(self) -> None:
-        """Raise ``ConfigError`` (a ``ValueError``) naming the first bad field."""
-        for name in ("num_actors", "envs_per_actor", "groups_per_actor"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"config key '{name}': must be >= 1, got {getattr(self, name)}")
-        if self.groups_per_actor > self.envs_per_actor or self.envs_per_actor % self.groups_per_actor:
-            raise ConfigError(
-                f"config key 'groups_per_actor': must divide envs_per_actor={self.envs_per_actor} (at most one "
-                f"group per env), got {self.groups_per_actor}; use groups_per_actor=1 for one call per actor"
-            )
-        for name in ("simulator_resource_per_actor", "num_cpus_per_actor", "num_gpus_per_actor"):
-            value = getattr(self, name)
-            if value < 0:
-                raise ConfigError(f"config key '{name}': must be >= 0, got {value}")
-            if value > 1 and value != int(value):
-                # Ray only accepts fractional resource requests below 1.
-                raise ConfigError(f"config key '{name}': above 1 must be a whole number, got {value}")
-        if self.max_restarts < -1:
-            raise ConfigError(f"config key 'max_restarts': must be >= -1 (-1 = unlimited), got {self.max_restarts}")
-        for name in ("step_timeout_s", "restart_timeout_s"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"config key '{name}': must be > 0, got {getattr(self, name)}")
-        if self.backend not in BACKENDS:
-            raise ConfigError(f"config key 'backend': {self.backend!r} is not one of {', '.join(BACKENDS)}")
 
 
 def actor_resources(config: SimPoolConfig, simulator_resource: str) -> dict[str, Any]:
     """What each simulator actor asks Ray for (``num_cpus``, ``num_gpus``, custom ``resources``); also
-    what ``clear.platform.resource_fit`` packs onto a cluster's nodes, so the two cannot drift apart."""
+    what ``clear.cluster.resource_fit`` packs onto a cluster's nodes, so the two cannot drift apart."""
     pinned = {simulator_resource: config.simulator_resource_per_actor} if config.simulator_resource_per_actor else {}
     return {"resources": pinned, "num_cpus": config.num_cpus_per_actor, "num_gpus": config.num_gpus_per_actor}
 
@@ -129,13 +67,13 @@ class SimulatorPool(ActorRecovery):
     Each actor's envs form ``groups_per_actor`` contiguous groups; a group is the unit of one remote
     call. Global group ``q = actor * groups_per_actor + g`` holds the global envs ``group_env_range(q)``.
     ``step`` steps every env and waits (one call per actor: nothing to overlap). A double-buffering
-    driver (``clear.platform.stepper``) calls ``submit_step(q, ...)`` / ``wait`` / ``collect([q])`` per
+    driver (``clear.rollout.stepper``) calls ``submit_step(q, ...)`` / ``wait`` / ``collect([q])`` per
     group instead: since Ray runs an actor's calls in submission order, the actor steps group g+1 while
     the driver handles group g's reply, and the resubmitted group g queues behind it, so the actor never
     idles between calls. With ``parallel_envs`` the actor is threaded and runs its groups' calls at the
     same time instead, in no guaranteed order: each call touches only its own envs (a ``reset_envs`` of
     some envs may run beside a step of others), and the host locks its shared counters.
-    ``clear.platform.sim_recovery`` has the crash semantics with several groups.
+    ``clear.rollout.sim_recovery`` has the crash semantics with several groups.
     """
 
     def __init__(self, config: SimPoolConfig, env_factory: EnvFactory, simulator_resource: str = "sim"):

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from clear.config import ConfigError
-from clear.platform.runs_store import check_runs_root, is_store_uri, uri_scheme
+from clear.runs.store import check_runs_root, is_store_uri, uri_scheme
 
 # Set by Ray's job supervisor on every entrypoint it starts (ray/_private/runtime_env/constants.py);
 # its metadata carries the job's submission id.
@@ -110,7 +110,7 @@ def check_job_paths(
 
 
 def resolve_runs_root(value: str) -> str:
-    """An absolute runs folder; an object-store URI as given (``clear.platform.runs_store``)."""
+    """An absolute runs folder; an object-store URI as given (``clear.runs.store``)."""
     return value if is_store_uri(value) else str(Path(value).resolve())
 
 

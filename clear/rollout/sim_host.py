@@ -2,9 +2,9 @@
 
 Why: one remote call should step several envs, amortising Ray's per-call cost. ``SimulatorHost`` is that
 batch of envs; ``SimulatorActor`` is the same class as a Ray actor (the Ray pool's unit), and the
-in-process pool (``clear.platform.local_pool``) hosts it directly, so both pools run identical env code.
+in-process pool (``clear.rollout.local_pool``) hosts it directly, so both pools run identical env code.
 
-Conventions (shared with the pools, see ``clear.platform.sim_pool``):
+Conventions (shared with the pools, see ``clear.rollout.sim_pool``):
 
 * Autoreset on (default) is gymnasium's "same-step" mode: when a step ends an episode, the host resets
   that env at once; ``obs`` is the first observation of the next episode and ``info`` the reset info plus

@@ -8,7 +8,7 @@ absolute first, because Ray workers do not share the driver's working directory.
 A training loop logs through a ``MetricBuffer``: metrics reach MLflow only once the checkpoint that
 covers them is written, so a run killed and resumed from that checkpoint neither loses nor repeats a
 step (see ``MetricBuffer``). A stage's run is reopened, not replaced, when the stage resumes
-(``Tracker.reopen``; ``clear.platform.stages`` decides when).
+(``Tracker.reopen``; ``clear.runs.stages`` decides when).
 """
 
 from __future__ import annotations
