@@ -50,6 +50,54 @@ def _with_prefix(message: str, prefix: str) -> str:
     return message.replace(KEY_MARK, f"{KEY_MARK}{prefix}.")
 
 
+def _key(config: Any, key: str) -> Any:
+    """``config.key`` with dots walking into sub-configs (``ppo.minibatch``)."""
+    value = config
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def check(
+    config: Any,
+    *keys: str,
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+) -> None:
+    """Raise ``ConfigError`` for the first of ``keys`` (attributes of ``config``) outside the bounds.
+
+    The one wording of a bound every ``validate()`` uses: ``config key 'a.b': must be >= 1, got 0``
+    (``ge``: >=, ``gt``: >, ``le``: <=, ``lt``: <; several bounds read ``must be > 0 and <= 1``). Keys
+    are relative to ``config``; the section that holds it adds its own name (``validate_section``).
+    A bool is not a number here: ``True`` for a count is an error, not 1.
+    """
+    bounds = [(op, bound) for op, bound in ((">=", ge), (">", gt), ("<=", le), ("<", lt)) if bound is not None]
+    if not bounds:
+        raise TypeError("check() needs at least one bound (ge, gt, le or lt)")
+    for key in keys:
+        value = _key(config, key)
+        in_range = not isinstance(value, bool) and isinstance(value, (int, float))
+        if in_range:
+            in_range = all(_OPS[op](value, bound) for op, bound in bounds)
+        if not in_range:
+            wanted = " and ".join(f"{op} {_fmt(bound)}" for op, bound in bounds)
+            raise ConfigError(f"{KEY_MARK}{key}': must be {wanted}, got {value!r}")
+
+
+_OPS: dict[str, Callable[[float, float], bool]] = {
+    ">=": lambda a, b: a >= b,
+    ">": lambda a, b: a > b,
+    "<=": lambda a, b: a <= b,
+    "<": lambda a, b: a < b,
+}
+
+
+def _fmt(bound: float) -> str:
+    return str(int(bound)) if float(bound).is_integer() else str(bound)
+
+
 @contextmanager
 def config_section(prefix: str) -> Iterator[None]:
     """Errors raised inside name their keys under ``prefix`` (e.g. ``ppo`` -> ``finetune.ppo.minibatch``).
