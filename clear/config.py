@@ -1,5 +1,10 @@
 """Typed configuration: OmegaConf structured configs loaded from YAML plus ``key=value`` overrides.
 
+``check(self, "key", ..., ge=/gt=/le=/lt=)`` is the one way a ``validate()`` bounds a number: it words
+every bound alike (``config key 'num_actors': must be >= 1, got 0``), a ``why=`` note in brackets if the
+bound needs one, so no hand-written ``if x < 1: raise`` remains to drift. Checks that are not bounds
+(a choice, a path, a divisibility) are written out, in the same form ``config key 'k': ..., got <value>``.
+
 Every stage declares its config as a dataclass (defaults + one-line docs). ``load_config`` merges a
 YAML file and command-line overrides onto that schema, so an unknown key or a wrong type fails at load
 time, before any work starts, with the offending key in the message. No resolver that evaluates code is
@@ -16,8 +21,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import numbers
 import sys
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
@@ -51,9 +57,16 @@ def _with_prefix(message: str, prefix: str) -> str:
 
 
 def _key(config: Any, key: str) -> Any:
-    """``config.key`` with dots walking into sub-configs (``ppo.minibatch``)."""
+    """``config.key`` with dots walking into sub-configs (``ppo.minibatch``) and mappings.
+
+    A mapping takes the rest of the key whole: its keys are names (Ray resource tags such as
+    ``node:10.0.0.7``) that may hold dots themselves (``local_resources.node:10.0.0.7``).
+    """
     value = config
-    for part in key.split("."):
+    parts = key.split(".")
+    for index, part in enumerate(parts):
+        if isinstance(value, Mapping):
+            return value[".".join(parts[index:])]
         value = getattr(value, part)
     return value
 
@@ -65,25 +78,30 @@ def check(
     gt: float | None = None,
     le: float | None = None,
     lt: float | None = None,
+    why: str | None = None,
 ) -> None:
     """Raise ``ConfigError`` for the first of ``keys`` (attributes of ``config``) outside the bounds.
 
     The one wording of a bound every ``validate()`` uses: ``config key 'a.b': must be >= 1, got 0``
-    (``ge``: >=, ``gt``: >, ``le``: <=, ``lt``: <; several bounds read ``must be > 0 and <= 1``). Keys
-    are relative to ``config``; the section that holds it adds its own name (``validate_section``).
-    A bool is not a number here: ``True`` for a count is an error, not 1.
+    (``ge``: >=, ``gt``: >, ``le``: <=, ``lt``: <; several bounds read ``must be > 0 and <= 1``). ``why``
+    says what a bound means where the number alone does not, in brackets after it: ``must be >= -1
+    (-1 = unlimited), got -2``. Keys are relative to ``config``; the section that holds it adds its own
+    name (``validate_section``). Any real number counts (a numpy integer too), but a bool does not:
+    ``True`` for a count is an error, not 1.
     """
     bounds = [(op, bound) for op, bound in ((">=", ge), (">", gt), ("<=", le), ("<", lt)) if bound is not None]
     if not bounds:
         raise TypeError("check() needs at least one bound (ge, gt, le or lt)")
     for key in keys:
         value = _key(config, key)
-        in_range = not isinstance(value, bool) and isinstance(value, (int, float))
+        in_range = not isinstance(value, bool) and isinstance(value, numbers.Real)
         if in_range:
             in_range = all(_OPS[op](value, bound) for op, bound in bounds)
         if not in_range:
             wanted = " and ".join(f"{op} {_fmt(bound)}" for op, bound in bounds)
-            raise ConfigError(f"{KEY_MARK}{key}': must be {wanted}, got {value!r}")
+            note = f" ({why})" if why else ""
+            shown = value if isinstance(value, numbers.Real) else repr(value)  # np.int64(3) reads 3
+            raise ConfigError(f"{KEY_MARK}{key}': must be {wanted}{note}, got {shown}")
 
 
 _OPS: dict[str, Callable[[float, float], bool]] = {
