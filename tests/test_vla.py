@@ -61,7 +61,7 @@ def model(tokenizer) -> DrivingVLA:
 
 # -- config ----------------------------------------------------------------------------------------------------
 def test_config_errors_name_the_field(tmp_path):
-    with pytest.raises(ConfigError, match=r"'preset'.*'tiny-ish'.*tiny, internvl3-1b"):
+    with pytest.raises(ConfigError, match=r"'preset': must be one of tiny, internvl3-1b, got 'tiny-ish'"):
         VLAConfig(preset="tiny-ish").validate()
     with pytest.raises(ConfigError, match="'num_tiles'"):
         VLAConfig(num_tiles=3).validate()
@@ -409,7 +409,7 @@ def test_internvl3_1b_missing_weights_message(tokenizer, tmp_path):
 
 
 def test_unknown_preset_fails_before_building(tokenizer):
-    with pytest.raises(ConfigError, match="unknown VLA preset 'internvl9'"):
+    with pytest.raises(ConfigError, match="'preset': must be one of .*, got 'internvl9'"):
         build_vla(VLAConfig(preset="internvl9"), tokenizer)
 
 

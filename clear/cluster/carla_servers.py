@@ -77,7 +77,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from clear.config import ConfigError, error_line, load_config
+from clear.config import ConfigError, check, error_line, load_config
 from clear.sim_link import backoff_delay, server_alive
 
 log = logging.getLogger(__name__)
@@ -156,70 +156,66 @@ class CarlaServersConfig:
     def validate(self) -> None:
         """Raise ``ConfigError`` naming the first bad key (relative to this config; see ``validate_section``)."""
         if not str(self.executable).strip():
-            raise ConfigError("config key 'executable': must be a non-empty path to CarlaUE4.sh")
+            raise ConfigError(
+                f"config key 'executable': must be a non-empty path to CarlaUE4.sh, got {self.executable!r}"
+            )
         if not self.gpus:
-            raise ConfigError("config key 'gpus': must list at least one GPU index")
+            raise ConfigError(f"config key 'gpus': must list at least one GPU index, got {list(self.gpus)}")
         if any(int(gpu) != gpu or gpu < 0 for gpu in self.gpus):
             raise ConfigError(f"config key 'gpus': GPU indices must be integers >= 0, got {list(self.gpus)}")
         if len(set(self.gpus)) != len(self.gpus):
-            raise ConfigError(f"config key 'gpus': a GPU is listed twice in {list(self.gpus)}")
-        if self.servers_per_gpu < 1:
-            raise ConfigError(f"config key 'servers_per_gpu': must be >= 1, got {self.servers_per_gpu}")
-        if self.port_stride < PORTS_PER_SERVER:
-            raise ConfigError(
-                f"config key 'port_stride': must be >= {PORTS_PER_SERVER}, got {self.port_stride}: a CARLA server "
-                "binds its rpc port N, N+1 (streaming) and N+2 (secondary), so closer servers would collide"
-            )
-        if self.base_port < 1024:
-            raise ConfigError(
-                f"config key 'base_port': must be >= 1024 (servers run as a non-root user), got {self.base_port}"
-            )
+            raise ConfigError(f"config key 'gpus': must list each GPU once, got {list(self.gpus)}")
+        check(self, "servers_per_gpu", ge=1)
+        check(
+            self,
+            "port_stride",
+            ge=PORTS_PER_SERVER,
+            why="a CARLA server binds its rpc port N, N+1 for streaming and N+2 as secondary; closer servers collide",
+        )
+        check(self, "base_port", ge=1024, why="servers run as a non-root user")
         last = self.base_port + (self.num_servers - 1) * self.port_stride + PORTS_PER_SERVER - 1
         if last > 65535:
             raise ConfigError(
-                f"config key 'base_port': {self.num_servers} servers from {self.base_port} with stride "
-                f"{self.port_stride} need ports up to {last}, above 65535"
+                f"config key 'base_port': must leave ports up to 65535 for {self.num_servers} servers with stride "
+                f"{self.port_stride} (they need up to {last}), got {self.base_port}"
             )
         for name in ("server_args", "gpu_args", "extra_args"):
             for arg in getattr(self, name):
                 flag = str(arg).split("=", 1)[0].lower()
                 if flag in PORT_FLAGS:
                     raise ConfigError(
-                        f"config key '{name}': {arg!r} sets a port; the supervisor sets every server's ports "
-                        "itself (base_port, port_stride)"
+                        f"config key '{name}': must not set a port (the supervisor sets every server's ports "
+                        f"itself: base_port, port_stride), got {arg!r}"
                     )
         for arg in self.gpu_args:
             try:
                 str(arg).format(gpu=0)
             except (KeyError, IndexError, ValueError) as error:
                 raise ConfigError(
-                    f"config key 'gpu_args': {arg!r} is not a template with only {{gpu}} in it ({error!r})"
+                    f"config key 'gpu_args': must be templates with only {{gpu}} in them ({error!r}), got {arg!r}"
                 ) from None
         if not str(self.health_host).strip():
-            raise ConfigError("config key 'health_host': must be a non-empty host name or address")
-        for name in (
+            raise ConfigError(
+                f"config key 'health_host': must be a non-empty host name or address, got {self.health_host!r}"
+            )
+        check(
+            self,
             "health_timeout_s",
             "check_interval_s",
             "startup_timeout_s",
             "backoff_base_s",
             "backoff_cap_s",
             "restart_window_s",
-        ):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"config key '{name}': must be > 0, got {getattr(self, name)}")
-        for name in ("healthy_reset_s", "stop_grace_s"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"config key '{name}': must be >= 0, got {getattr(self, name)}")
-        if self.backoff_cap_s < self.backoff_base_s:
-            raise ConfigError(
-                f"config key 'backoff_cap_s': must be >= backoff_base_s={self.backoff_base_s}, got {self.backoff_cap_s}"
-            )
-        if self.unhealthy_checks < 1:
-            raise ConfigError(f"config key 'unhealthy_checks': must be >= 1, got {self.unhealthy_checks}")
-        if self.max_restarts < -1:
-            raise ConfigError(f"config key 'max_restarts': must be >= -1 (-1 = unlimited), got {self.max_restarts}")
+            gt=0,
+        )
+        check(self, "healthy_reset_s", "stop_grace_s", ge=0)
+        check(self, "backoff_cap_s", ge=self.backoff_base_s, why="backoff_base_s")
+        check(self, "unhealthy_checks", ge=1)
+        check(self, "max_restarts", ge=-1, why="-1 = unlimited")
         if self.log_dir is not None and not str(self.log_dir).strip():
-            raise ConfigError("config key 'log_dir': must be None (this process's output) or a folder path")
+            raise ConfigError(
+                f"config key 'log_dir': must be None (this process's output) or a folder path, got {self.log_dir!r}"
+            )
 
     @property
     def num_servers(self) -> int:
@@ -446,7 +442,7 @@ class CarlaServerSupervisor:
             raise RuntimeError("the supervisor was started already")
         executable = Path(self.config.executable)
         if not executable.is_file() or not os.access(executable, os.X_OK):
-            raise ConfigError(f"config key 'executable': {executable} is not an executable file")
+            raise ConfigError(f"config key 'executable': must be an executable file, got '{executable}'")
         for spec in self.specs:
             for port in spec.ports:
                 if port_in_use(port):

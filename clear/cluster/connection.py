@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import ray
 
-from clear.config import ConfigError
+from clear.config import ConfigError, check
 
 log = logging.getLogger(__name__)
 
@@ -47,25 +47,25 @@ class ClusterConfig:
     def validate(self) -> None:
         """Raise ``ConfigError`` naming the first bad key (relative to this config; see ``validate_section``)."""
         if self.address is not None and not self.address.strip():
-            raise ConfigError("config key 'address': must be None (embedded local Ray) or a non-empty address")
-        if self.num_cpus < 1:
-            raise ConfigError(f"config key 'num_cpus': must be >= 1, got {self.num_cpus}")
+            raise ConfigError(
+                f"config key 'address': must be None (embedded local Ray) or a non-empty address, got {self.address!r}"
+            )
+        check(self, "num_cpus", ge=1)
         for name in ("simulator_resource", "learner_resource", "namespace", "dashboard_host"):
             if not str(getattr(self, name)).strip():
-                raise ConfigError(f"config key '{name}': must be a non-empty string")
-        for tag, amount in self.local_resources.items():
+                raise ConfigError(f"config key '{name}': must be a non-empty string, got {getattr(self, name)!r}")
+        for tag in self.local_resources:
             if not str(tag).strip():
-                raise ConfigError("config key 'local_resources': a resource name is empty")
-            if amount < 0:
-                raise ConfigError(f"config key 'local_resources.{tag}': must be >= 0, got {amount}")
+                raise ConfigError(f"config key 'local_resources': resource names must be non-empty, got {tag!r}")
+            check(self, f"local_resources.{tag}", ge=0)
         if self.address is None:
             # An embedded node lacking a tag would leave the actors that need it pending forever.
             for name in ("simulator_resource", "learner_resource"):
                 tag = getattr(self, name)
                 if self.local_resources.get(tag, 0) <= 0:
                     raise ConfigError(
-                        f"config key '{name}': {tag!r} is not offered by local_resources "
-                        f"{dict(self.local_resources)}; actors needing it could never be scheduled locally"
+                        f"config key '{name}': must be offered by local_resources {dict(self.local_resources)} "
+                        f"(actors needing it could never be scheduled locally), got {tag!r}"
                     )
 
 

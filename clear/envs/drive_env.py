@@ -26,7 +26,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from clear.config import ConfigError, config_section, describe_config_error, validate_section
+from clear.config import ConfigError, check, config_section, describe_config_error, validate_section
 from clear.envs.camera import EGO_COLOR, WAYPOINT_COLORS, BevCamera
 from clear.envs.carla.config import CarlaBackendConfig
 from clear.envs.controller import (
@@ -69,12 +69,8 @@ class HighwayBackendConfig:
     route_deviation_distance: float = 4.0  # metres away from every route lane that end the route (CARLA: 30)
 
     def validate(self) -> None:
-        for key in ("traffic_window_ahead", "route_deviation_distance"):
-            if not getattr(self, key) > 0:
-                raise ConfigError(f"config key '{key}': must be > 0, got {getattr(self, key)}")
-        for key in ("traffic_window_behind", "traffic_density_scale", "max_vehicles"):
-            if getattr(self, key) < 0:
-                raise ConfigError(f"config key '{key}': must be >= 0, got {getattr(self, key)}")
+        check(self, "traffic_window_ahead", "route_deviation_distance", gt=0)
+        check(self, "traffic_window_behind", "traffic_density_scale", "max_vehicles", ge=0)
 
 
 @dataclass
@@ -105,7 +101,7 @@ class DriveEnvConfig:
 
     def validate(self) -> None:
         if self.backend not in BACKENDS:
-            raise ConfigError(f"config key 'backend': {self.backend!r} is not one of {', '.join(BACKENDS)}")
+            raise ConfigError(f"config key 'backend': must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
         validate_section("highway", self.highway)  # each backend's own values, checked on every backend
         validate_section("carla", self.carla)
         validate_section("reward", self.reward)
@@ -114,41 +110,32 @@ class DriveEnvConfig:
                 self.carla.route_file(self.suite)  # names the suite when it has no route file
         elif self.suite not in SUITES:
             raise ConfigError(
-                f"config key 'suite': unknown route suite {self.suite!r}; choose one of {', '.join(SUITES)}"
+                f"config key 'suite': must be a route suite, one of {', '.join(SUITES)}, got {self.suite!r}"
             )
         size = route_count(self, self.suite)
-        if self.route_id is not None and not 0 <= self.route_id < size:
-            raise ConfigError(
-                f"config key 'route_id': {self.route_id} out of range for suite {self.suite!r} (0..{size - 1})"
-            )
+        if self.route_id is not None:
+            check(self, "route_id", ge=0, lt=size, why=f"suite {self.suite!r} has {size} routes")
         if self.protocol not in PROTOCOLS:
-            raise ConfigError(f"config key 'protocol': {self.protocol!r} is not one of {', '.join(PROTOCOLS)}")
+            raise ConfigError(f"config key 'protocol': must be one of {', '.join(PROTOCOLS)}, got {self.protocol!r}")
         if self.action_space not in ACTION_SPACES:
-            raise ConfigError(f"config key 'action_space': {self.action_space!r} is not one of {ACTION_SPACES}")
-        for key in ("simulation_frequency", "policy_frequency"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"config key '{key}': must be >= 1, got {getattr(self, key)}")
+            raise ConfigError(
+                f"config key 'action_space': must be one of {', '.join(ACTION_SPACES)}, got {self.action_space!r}"
+            )
+        check(self, "simulation_frequency", "policy_frequency", ge=1)
         if self.simulation_frequency % self.policy_frequency:
-            raise ConfigError("config key 'simulation_frequency': must be a multiple of policy_frequency")
+            raise ConfigError(
+                f"config key 'simulation_frequency': must be a multiple of policy_frequency={self.policy_frequency}, "
+                f"got {self.simulation_frequency}"
+            )
         if len(self.anchors_x) < 1 or sorted(self.anchors_x) != list(self.anchors_x) or self.anchors_x[0] <= 0:
-            raise ConfigError("config key 'anchors_x': needs increasing positive distances")
-        for key in ("image_width", "image_height"):
-            if getattr(self, key) < 16:
-                raise ConfigError(f"config key '{key}': at least 16 pixels, got {getattr(self, key)}")
-        for key in (
-            "pixels_per_metre",
-            "lateral_limit",
-            "max_speed_command",
-            "blocked_timeout_s",
-        ):
-            if not getattr(self, key) > 0:
-                raise ConfigError(f"config key '{key}': must be > 0, got {getattr(self, key)}")
-        if self.min_speed_command < 0:
-            raise ConfigError(f"config key 'min_speed_command': must be >= 0, got {self.min_speed_command}")
+            raise ConfigError(f"config key 'anchors_x': must be increasing positive distances, got {self.anchors_x}")
+        check(self, "image_width", "image_height", ge=16, why="pixels")
+        check(self, "pixels_per_metre", "lateral_limit", "max_speed_command", "blocked_timeout_s", gt=0)
+        check(self, "min_speed_command", ge=0)
         if self.min_speed_command >= self.max_speed_command:
             raise ConfigError(
-                f"config key 'min_speed_command': {self.min_speed_command} is not below "
-                f"max_speed_command {self.max_speed_command}"
+                f"config key 'min_speed_command': must be below max_speed_command={self.max_speed_command}, "
+                f"got {self.min_speed_command}"
             )
 
 

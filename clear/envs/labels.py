@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clear.config import ConfigError
+from clear.config import check
 from clear.envs.controller import world_to_ego
 
 
@@ -48,12 +48,8 @@ class LabelConfig:
 
     def validate(self) -> None:
         """Keys are named relative to this config; the stage holding it adds ``labels.``."""
-        for key in ("num_path", "num_speed"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"config key '{key}': must be >= 1, got {getattr(self, key)}")
-        for key in ("path_spacing", "speed_dt"):
-            if not getattr(self, key) > 0:
-                raise ConfigError(f"config key '{key}': must be > 0, got {getattr(self, key)}")
+        check(self, "num_path", "num_speed", ge=1)
+        check(self, "path_spacing", "speed_dt", gt=0)
 
 
 def _extend(trajectory: np.ndarray, seconds: float) -> np.ndarray:

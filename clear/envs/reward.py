@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clear.config import ConfigError
+from clear.config import ConfigError, check
 
 PROGRESS_TERMS = ("route", "distance")
 
@@ -42,9 +42,10 @@ class RewardConfig:
 
     def validate(self) -> None:
         if self.progress not in PROGRESS_TERMS:
-            raise ConfigError(f"config key 'progress': {self.progress!r} is not one of {', '.join(PROGRESS_TERMS)}")
-        if not self.progress_reference_m > 0:
-            raise ConfigError(f"config key 'progress_reference_m': must be > 0, got {self.progress_reference_m}")
+            raise ConfigError(
+                f"config key 'progress': must be one of {', '.join(PROGRESS_TERMS)}, got {self.progress!r}"
+            )
+        check(self, "progress_reference_m", gt=0)
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from clear.config import ConfigError
+from clear.config import ConfigError, check
 from clear.models.lora import apply_lora, is_lora_parameter
 from clear.models.tokenizer import (
     IMG_CONTEXT,
@@ -100,10 +100,11 @@ class VLAConfig:
             raise ConfigError(f"config key '{key}': {message}")
 
         if self.preset not in PRESETS:
-            fail("preset", f"unknown VLA preset {self.preset!r}; choose one of {', '.join(PRESETS)}")
+            fail("preset", f"must be one of {', '.join(PRESETS)}, got {self.preset!r}")
         if self.dtype not in DTYPES:
-            fail("dtype", f"{self.dtype!r} is not one of {', '.join(DTYPES)}")
-        for key in (
+            fail("dtype", f"must be one of {', '.join(DTYPES)}, got {self.dtype!r}")
+        check(
+            self,
             "image_height",
             "image_width",
             "num_tiles",
@@ -127,37 +128,37 @@ class VLAConfig:
             "tiny_text_kv_heads",
             "tiny_text_intermediate_size",
             "tiny_max_positions",
-        ):
-            if getattr(self, key) < 1:
-                fail(key, f"must be positive, got {getattr(self, key)}")
+            ge=1,
+        )
         if self.image_width % self.num_tiles:
-            fail("num_tiles", f"image_width {self.image_width} does not split into {self.num_tiles} equal tiles")
+            fail("num_tiles", f"must split image_width={self.image_width} into equal tiles, got {self.num_tiles}")
         if self.nav_dim < 8 or (self.nav_dim - 6) % 2:
-            fail("nav_dim", f"{self.nav_dim} is not 2 x (target points) + 4 (command) + 2 (speed, speed limit)")
-        for key in ("path_waypoint_spacing", "speed_waypoint_dt"):
-            if not getattr(self, key) > 0:
-                fail(key, f"must be > 0, got {getattr(self, key)}")
-        if self.position_scale <= 0 or self.speed_scale <= 0:
-            fail("position_scale" if self.position_scale <= 0 else "speed_scale", "must be positive")
-        if self.lora_r < 0:
-            fail("lora_r", f"must be >= 0 (0 disables LoRA), got {self.lora_r}")
-        if not 0.0 <= self.lora_dropout < 1.0:
-            fail("lora_dropout", f"must be in [0, 1), got {self.lora_dropout}")
+            fail("nav_dim", f"must be 2 x (target points) + 4 (command) + 2 (speed, speed limit), got {self.nav_dim}")
+        check(self, "path_waypoint_spacing", "speed_waypoint_dt", "position_scale", "speed_scale", gt=0)
+        check(self, "lora_r", ge=0, why="0 disables LoRA")
+        check(self, "lora_dropout", ge=0, lt=1)
         if not self.lora_targets:
-            fail("lora_targets", "empty: use 'all-linear' or a list of Linear layer names")
+            fail("lora_targets", f"must be 'all-linear' or a list of Linear layer names, got {self.lora_targets!r}")
         if self.preset == "tiny":
             patches = self.tiny_vision_image_size / self.tiny_vision_patch_size
             side = patches * self.tiny_downsample_ratio
             if patches != int(patches) or side != int(side) or side < 1 or (1 / self.tiny_downsample_ratio) % 1:
                 fail(
                     "tiny_downsample_ratio",
-                    f"{self.tiny_vision_image_size} px / patch {self.tiny_vision_patch_size} "
-                    f"x {self.tiny_downsample_ratio} is not a whole number of tokens per side",
+                    f"must turn {self.tiny_vision_image_size} px / patch {self.tiny_vision_patch_size} into a whole "
+                    f"number of tokens per side, got {self.tiny_downsample_ratio}",
                 )
             if self.tiny_vision_hidden_size % self.tiny_vision_heads:
-                fail("tiny_vision_heads", "must divide tiny_vision_hidden_size")
+                fail(
+                    "tiny_vision_heads",
+                    f"must divide tiny_vision_hidden_size={self.tiny_vision_hidden_size}, got {self.tiny_vision_heads}",
+                )
             if self.tiny_text_hidden_size % self.tiny_text_heads or self.tiny_text_heads % self.tiny_text_kv_heads:
-                fail("tiny_text_heads", "must divide tiny_text_hidden_size and be a multiple of tiny_text_kv_heads")
+                fail(
+                    "tiny_text_heads",
+                    f"must divide tiny_text_hidden_size={self.tiny_text_hidden_size} and be a multiple of "
+                    f"tiny_text_kv_heads={self.tiny_text_kv_heads}, got {self.tiny_text_heads}",
+                )
 
     def check_labels(self, labels: Mapping[str, Any], source: str) -> None:
         """The heads predict the waypoints ``labels`` (a dataset manifest's) describe, or a ConfigError.

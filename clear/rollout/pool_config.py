@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from clear.config import ConfigError
+from clear.config import ConfigError, check
 
 BACKENDS = ("ray", "local")  # sim-tagged Ray actors | envs in this process
 
@@ -49,25 +49,20 @@ class SimPoolConfig:
 
     def validate(self) -> None:
         """Raise ``ConfigError`` (a ``ValueError``) naming the first bad field."""
-        for name in ("num_actors", "envs_per_actor", "groups_per_actor"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"config key '{name}': must be >= 1, got {getattr(self, name)}")
+        check(self, "num_actors", "envs_per_actor", "groups_per_actor", ge=1)
         if self.groups_per_actor > self.envs_per_actor or self.envs_per_actor % self.groups_per_actor:
             raise ConfigError(
                 f"config key 'groups_per_actor': must divide envs_per_actor={self.envs_per_actor} (at most one "
-                f"group per env), got {self.groups_per_actor}; use groups_per_actor=1 for one call per actor"
+                "group per env; groups_per_actor=1 for one call per actor), got "
+                f"{self.groups_per_actor}"
             )
         for name in ("simulator_resource_per_actor", "num_cpus_per_actor", "num_gpus_per_actor"):
+            check(self, name, ge=0)
             value = getattr(self, name)
-            if value < 0:
-                raise ConfigError(f"config key '{name}': must be >= 0, got {value}")
             if value > 1 and value != int(value):
                 # Ray only accepts fractional resource requests below 1.
-                raise ConfigError(f"config key '{name}': above 1 must be a whole number, got {value}")
-        if self.max_restarts < -1:
-            raise ConfigError(f"config key 'max_restarts': must be >= -1 (-1 = unlimited), got {self.max_restarts}")
-        for name in ("step_timeout_s", "restart_timeout_s"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"config key '{name}': must be > 0, got {getattr(self, name)}")
+                raise ConfigError(f"config key '{name}': must be a whole number above 1, got {value}")
+        check(self, "max_restarts", ge=-1, why="-1 = unlimited")
+        check(self, "step_timeout_s", "restart_timeout_s", gt=0)
         if self.backend not in BACKENDS:
-            raise ConfigError(f"config key 'backend': {self.backend!r} is not one of {', '.join(BACKENDS)}")
+            raise ConfigError(f"config key 'backend': must be one of {', '.join(BACKENDS)}, got {self.backend!r}")

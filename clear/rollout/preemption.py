@@ -16,7 +16,7 @@ from typing import Any
 
 import ray
 
-from clear.config import ConfigError
+from clear.config import check
 
 
 @dataclass
@@ -29,12 +29,8 @@ class PreemptionConfig:
     poll_every: int = 4  # group steps between looks at the board
 
     def validate(self) -> None:
-        if not 0 < self.threshold <= 1:
-            raise ConfigError(f"config key 'threshold': must be in (0, 1], got {self.threshold}")
-        if not 0 < self.min_fraction <= 1:
-            raise ConfigError(f"config key 'min_fraction': must be in (0, 1], got {self.min_fraction}")
-        if self.poll_every < 1:
-            raise ConfigError(f"config key 'poll_every': must be >= 1, got {self.poll_every}")
+        check(self, "threshold", "min_fraction", gt=0, le=1)
+        check(self, "poll_every", ge=1)
 
 
 class RolloutBoard:

@@ -31,7 +31,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from clear.config import ConfigError
+from clear.config import ConfigError, check
 from clear.rollout.local_pool import Pool
 from clear.rollout.step_batch import StepBatch
 
@@ -56,13 +56,9 @@ class CollectionConfig:
     def validate(self) -> None:
         """Raise ``ConfigError`` naming the first bad field."""
         if self.mode not in MODES:
-            raise ConfigError(f"config key 'mode': {self.mode!r} is not one of {', '.join(MODES)}")
-        if self.ready_envs < 1:
-            raise ConfigError(f"config key 'ready_envs': must be >= 1, got {self.ready_envs}")
-        if self.max_lead < 1:
-            raise ConfigError(f"config key 'max_lead': must be >= 1, got {self.max_lead}")
-        if self.ready_wait_s < 0:
-            raise ConfigError(f"config key 'ready_wait_s': must be >= 0, got {self.ready_wait_s}")
+            raise ConfigError(f"config key 'mode': must be one of {', '.join(MODES)}, got {self.mode!r}")
+        check(self, "ready_envs", "max_lead", ge=1)
+        check(self, "ready_wait_s", ge=0)
 
 
 class StepConsumer(Protocol):

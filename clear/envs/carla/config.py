@@ -10,7 +10,7 @@ import os
 from dataclasses import dataclass, field
 from typing import ClassVar
 
-from clear.config import ConfigError, validate_section
+from clear.config import ConfigError, check, validate_section
 from clear.envs.carla.connection import CarlaConnectionConfig
 
 
@@ -39,22 +39,20 @@ class CarlaBackendConfig:
 
     def validate(self) -> None:
         validate_section("connection", self.connection)
-        if self.servers_per_host < 1:
-            raise ConfigError(f"config key 'servers_per_host': must be >= 1, got {self.servers_per_host}")
+        check(self, "servers_per_host", ge=1)
         if not os.path.isabs(self.slot_lock_dir):  # relative: envs of jobs in different dirs would not see each other
             raise ConfigError(f"config key 'slot_lock_dir': must be an absolute path, got {self.slot_lock_dir!r}")
-        if self.port_stride < 2:
-            raise ConfigError(f"config key 'port_stride': must be >= 2 (rpc and streaming), got {self.port_stride}")
+        check(self, "port_stride", ge=2, why="rpc and streaming")
         top = self.connection.port + (self.servers_per_host - 1) * self.port_stride + 1
         if top > 65535:
-            raise ConfigError(f"config key 'servers_per_host': ports run past 65535 (up to {top})")
-        for key in ("camera_fov", "route_resolution", "route_deviation_distance", "seconds_per_metre"):
-            if not getattr(self, key) > 0:
-                raise ConfigError(f"config key '{key}': must be > 0, got {getattr(self, key)}")
-        if self.initial_seconds < 0 or self.background_vehicles < 0:
-            raise ConfigError("config keys 'initial_seconds' and 'background_vehicles' must be >= 0")
+            raise ConfigError(
+                f"config key 'servers_per_host': must keep ports within 65535 (they run up to {top}), "
+                f"got {self.servers_per_host}"
+            )
+        check(self, "camera_fov", "route_resolution", "route_deviation_distance", "seconds_per_metre", gt=0)
+        check(self, "initial_seconds", "background_vehicles", ge=0)
         if len(self.camera_position) != 3:
-            raise ConfigError(f"config key 'camera_position': needs x, y, z, got {self.camera_position}")
+            raise ConfigError(f"config key 'camera_position': must be x, y, z, got {self.camera_position}")
 
     def route_file(self, suite: str) -> str:
         if suite not in self.route_files:

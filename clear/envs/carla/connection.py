@@ -40,7 +40,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from clear.config import ConfigError
+from clear.config import ConfigError, check
 from clear.sim_link import SimulatorLost, backoff_delay
 
 log = logging.getLogger(__name__)
@@ -92,26 +92,16 @@ class CarlaConnectionConfig:
     backoff_max_s: float = 30.0  # cap on one wait [s]
 
     def validate(self) -> None:
-        for key in ("port", "traffic_manager_port"):
-            if not 0 < getattr(self, key) < 65536:
-                raise ConfigError(f"config key '{key}': {getattr(self, key)} is not a TCP port (1..65535)")
+        check(self, "port", "traffic_manager_port", gt=0, lt=65536, why="a TCP port")
         if self.traffic_manager_port in (self.port, self.port + 1):
             raise ConfigError(
-                f"config key 'traffic_manager_port': {self.traffic_manager_port} is the server's rpc or streaming "
-                f"port (port={self.port}); a local server or tunnel already binds it"
+                f"config key 'traffic_manager_port': must not be the server's rpc or streaming port "
+                f"(port={self.port}), which a local server or tunnel already binds, got {self.traffic_manager_port}"
             )
-        if not 0 < self.fixed_delta_seconds <= MAX_FIXED_DELTA_S:
-            raise ConfigError(
-                f"config key 'fixed_delta_seconds': must be in (0, {MAX_FIXED_DELTA_S}] (CARLA's physics "
-                f"substepping limit), got {self.fixed_delta_seconds}"
-            )
-        for key in ("timeout_s", "backoff_s", "backoff_max_s"):
-            if not getattr(self, key) > 0:
-                raise ConfigError(f"config key '{key}': must be > 0, got {getattr(self, key)}")
-        if self.retries < 0:
-            raise ConfigError(f"config key 'retries': must be >= 0, got {self.retries}")
-        if self.backoff_factor < 1:
-            raise ConfigError(f"config key 'backoff_factor': must be >= 1, got {self.backoff_factor}")
+        check(self, "fixed_delta_seconds", gt=0, le=MAX_FIXED_DELTA_S, why="CARLA's physics substepping limit")
+        check(self, "timeout_s", "backoff_s", "backoff_max_s", gt=0)
+        check(self, "retries", ge=0)
+        check(self, "backoff_factor", ge=1)
 
     def ticks_per_step(self, policy_frequency: int) -> int:
         """World ticks per policy step; the policy period must be a whole number of physics steps."""
