@@ -286,7 +286,7 @@ def test_backend_config_errors_name_the_key(tmp_path):
         make_env_config(backend="carla", suite="bench2drive")
     with pytest.raises(ConfigError, match="'backend'"):
         make_env_config(backend="sumo")
-    with pytest.raises(ConfigError, match=r"'route_id': must be >= 0 and < \d+ \(suite 'longest6' has \d+ routes\), got 2"):
+    with pytest.raises(ConfigError, match=r"'route_id': must be >= 0 and < 2 \(suite 'longest6' has 2 routes\), got 2"):
         carla_config(tmp_path, route_id=2)
     with pytest.raises(ConfigError, match="'backend'.*highway"):
         DriveEnv(carla_config(tmp_path))

@@ -21,6 +21,7 @@ from clear.cluster.connection import ClusterConfig
 from clear.config import (
     ConfigError,
     StageInputError,
+    check,
     config_section,
     error_line,
     load_config,
@@ -303,3 +304,94 @@ def test_finetune_missing_checkpoint_and_pretrain_missing_dataset_are_one_line(t
     )
     assert not (tmp_path / "mlflow.db").exists()  # refused before any run was recorded
     assert not (tmp_path / "ft").exists() and not (tmp_path / "pt").exists()  # and before any run folder
+
+
+# -- check(): the one wording of a bound ------------------------------------------------------------------------
+@dataclasses.dataclass
+class _Bounded:
+    size: float = 1
+    other: float = 1
+
+
+@dataclasses.dataclass
+class _Holder:
+    inner: _Bounded = dataclasses.field(default_factory=_Bounded)
+    resources: dict[str, float] = dataclasses.field(default_factory=dict)
+
+    def validate(self) -> None:
+        check(self, "inner.size", ge=1)
+
+
+def test_check_words_a_bound_as_config_key_must_be_got():
+    with pytest.raises(ConfigError, match=r"^config key 'size': must be >= 1, got 0$"):
+        check(_Bounded(size=0), "size", ge=1)
+    check(_Bounded(size=1), "size", ge=1)  # in range: nothing raised
+
+
+@pytest.mark.parametrize(
+    ("bounds", "ok", "bad", "wording"),
+    [
+        ({"ge": 1}, 1, 0.5, ">= 1"),
+        ({"gt": 0}, 1e-9, 0, "> 0"),
+        ({"le": 1}, 1, 1.5, "<= 1"),
+        ({"lt": 1}, 0.5, 1, "< 1"),
+        ({"gt": 0, "le": 1}, 1, 0, "> 0 and <= 1"),
+        ({"ge": 0, "lt": 1}, 0, 1, ">= 0 and < 1"),
+        ({"le": 0.1}, 0.1, 0.2, "<= 0.1"),  # a fractional bound as written, a whole float as an integer
+        ({"ge": 2.0}, 2, 1, ">= 2"),
+    ],
+)
+def test_check_ge_gt_le_lt_keep_their_edges(bounds, ok, bad, wording):
+    check(_Bounded(size=ok), "size", **bounds)
+    with pytest.raises(ConfigError, match=rf"^config key 'size': must be {re.escape(wording)}, got {bad}$"):
+        check(_Bounded(size=bad), "size", **bounds)
+
+
+@pytest.mark.parametrize("value", [True, False, None, "3", float("nan")])
+def test_check_rejects_a_bool_and_what_is_not_a_number(value):
+    with pytest.raises(ConfigError, match=rf"^config key 'size': must be >= 0, got {re.escape(repr(value))}$"):
+        check(_Bounded(size=value), "size", ge=0)
+
+
+def test_check_takes_numpy_numbers_and_shows_them_plainly():
+    import numpy as np
+
+    check(_Bounded(size=np.int64(3)), "size", ge=1)
+    with pytest.raises(ConfigError, match=r"^config key 'size': must be >= 1, got 0$"):
+        check(_Bounded(size=np.int64(0)), "size", ge=1)
+
+
+def test_check_names_the_first_bad_key_and_adds_why():
+    with pytest.raises(ConfigError, match=r"^config key 'other': must be >= 1, got 0$"):
+        check(_Bounded(size=1, other=0), "size", "other", ge=1)
+    with pytest.raises(ConfigError, match=r"^config key 'size': must be >= -1 \(-1 = unlimited\), got -2$"):
+        check(_Bounded(size=-2), "size", ge=-1, why="-1 = unlimited")
+    with pytest.raises(TypeError, match="at least one bound"):
+        check(_Bounded(), "size")
+
+
+def test_check_walks_dotted_keys_into_sections_and_mappings():
+    with pytest.raises(ConfigError, match=r"^config key 'inner\.size': must be >= 1, got 0$"):
+        check(_Holder(inner=_Bounded(size=0)), "inner.size", ge=1)
+    holder = _Holder(resources={"node:10.0.0.7": -1.0})  # a mapping's key keeps its own dots
+    with pytest.raises(ConfigError, match=r"^config key 'resources\.node:10\.0\.0\.7': must be >= 0, got -1\.0$"):
+        check(holder, "resources.node:10.0.0.7", ge=0)
+
+
+def test_check_gets_its_section_prefix_through_validate_section():
+    with pytest.raises(ConfigError, match=r"^config key 'env\.pool\.inner\.size': must be >= 1, got 0$"):
+        with config_section("env"):
+            validate_section("pool", _Holder(inner=_Bounded(size=0)))
+
+
+def test_configs_bound_one_key_per_message_in_the_check_wording():
+    with pytest.raises(ConfigError, match=r"^config key 'initial_seconds': must be >= 0, got -1\.0$"):
+        CarlaBackendConfig(initial_seconds=-1.0).validate()
+    with pytest.raises(ConfigError, match=r"^config key 'background_vehicles': must be >= 0, got -1$"):
+        CarlaBackendConfig(background_vehicles=-1).validate()
+    with pytest.raises(ConfigError, match=r"^config key 'carla\.connection\.port': must be > 0 and < 65536 \(a TCP"):
+        validate_section("carla", CarlaBackendConfig(connection=CarlaConnectionConfig(port=70000)))
+    with pytest.raises(ConfigError, match=r"^config key 'local_resources\.node:10\.0\.0\.7': must be >= 0, got -1$"):
+        ClusterConfig(local_resources={"sim": 1, "learner": 1, "node:10.0.0.7": -1}).validate()
+    with pytest.raises(ConfigError, match=r"^config key 'threshold': must be > 0 and <= 1, got 1\.5$"):
+        PreemptionConfig(threshold=1.5).validate()

@@ -83,7 +83,8 @@ def test_unknown_suite_is_rejected_with_its_name():
 
 
 def test_route_id_out_of_range_is_rejected():
-    with pytest.raises(ConfigError, match=r"'route_id': must be >= 0 and < \d+ \(suite 'bench2drive' has \d+ routes\), got 50"):
+    out_of_range = r"'route_id': must be >= 0 and < (\d+) \(suite 'bench2drive' has \1 routes\), got 50"
+    with pytest.raises(ConfigError, match=out_of_range):
         make_env(suite="bench2drive", route_id=50)
     env = make_env(suite="bench2drive")
     with pytest.raises(ValueError, match="out of range"):
