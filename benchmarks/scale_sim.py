@@ -131,7 +131,8 @@ class LatencyEnvFactory:
 
 
 class ImageStatsPolicy:
-    """``RolloutPolicy`` on camera observations: reads every image byte (8 slice means) + speed."""
+    """The collector's acting policy (``clear.rollout.acting``, sampling only) on camera observations: reads
+    every image byte (8 slice means) + speed."""
 
     def __init__(self, agent):
         self.agent = agent

@@ -22,6 +22,7 @@ from clear.models.policy_checkpoint import DRIVING_SETTINGS, load_policy_checkpo
 from clear.models.synthetic import save_tiny_random_vla, tiny_random_vla
 from clear.models.vla import VLAConfig
 from clear.rl import MLPActorCritic
+from clear.rollout.acting import ActingPolicy, observes
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +95,18 @@ def test_vector_policy_deterministic_actions_are_the_gaussian_mean():
     assert not torch.allclose(policy.act(features)[0], actions)  # std 1 at init: a sample is not the mean
 
 
+def test_every_policy_is_an_acting_policy(vla_and_tokenizer):
+    from clear.eval.policies import ExpertPolicy, VLAPlanPolicy
+
+    frozen, env = _policy(vla_and_tokenizer, "waypoint")
+    vla, tokenizer = vla_and_tokenizer
+    plan = VLAPlanPolicy(vla, tokenizer, frozen.agent, frozen.config, env.config.anchors_x)
+    vector = VectorPolicy(MLPActorCritic(3, 2), np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+    for policy in (frozen, _policy(vla_and_tokenizer, "control")[0], plan, ExpertPolicy(), vector):
+        assert isinstance(policy, ActingPolicy), type(policy).__name__
+    assert observes(ExpertPolicy()) == "expert_action" and observes(frozen) == "observation"
+
+
 def test_policy_checkpoint_round_trip(vla_and_tokenizer, tmp_path):
     policy, env = _policy(vla_and_tokenizer, "waypoint")
     vla, tokenizer = vla_and_tokenizer
@@ -121,10 +134,13 @@ def test_policy_checkpoint_round_trip(vla_and_tokenizer, tmp_path):
 
 
 def test_bad_policy_config_names_the_key():
-    with pytest.raises(ConfigError, match="policy.residual_lateral"):
+    with pytest.raises(ConfigError, match=r"config key 'policy.residual_lateral': must be > 0, got 0.0"):
         PolicyConfig(residual_lateral=0.0).validate()
-    with pytest.raises(ConfigError, match="policy.action_space"):
+    with pytest.raises(ConfigError, match=r"config key 'policy.action_space': must be .*, got 'steer'"):
         PolicyConfig(action_space="steer").validate()
+    with pytest.raises(ConfigError, match=r"config key 'policy.init_concentration': must be > 1, got 1.0"):
+        PolicyConfig(init_concentration=1.0).validate()
+    PolicyConfig(speed_dt=None).validate()  # None: the VLA checkpoint's spacing
 
 
 def test_speed_dt_comes_from_the_vla_and_a_mismatch_names_the_key():

@@ -22,7 +22,12 @@ def test_jobs_are_the_same_fixed_validation_episodes():
 
 @pytest.mark.parametrize(
     ("field", "value", "key"),
-    [("every_samples", -1, "every_samples"), ("routes", 0, "routes"), ("first_route", 999, "first_route")],
+    [
+        ("every_samples", -1, "config key 'every_samples': must be >= 0, got -1"),
+        ("routes", 0, "config key 'routes': must be >= 1, got 0"),
+        ("first_route", -1, "config key 'first_route': must be >= 0, got -1"),
+        ("first_route", 999, "config key 'first_route': .* got 999"),
+    ],
 )
 def test_bad_validation_config_names_the_key(field, value, key):
     with pytest.raises(ConfigError, match=key):

@@ -1,8 +1,7 @@
-"""The three policies evaluation drives, behind the one acting interface, and one loader for them.
+"""The three policies evaluation drives, behind the one acting protocol, and one loader for them.
 
-Acting interface (the episode runner's): ``encode(observations)``, ``act(features, deterministic)``,
-``value(features)``, ``env_actions(features, actions)``. Evaluation always acts with
-``deterministic=True`` (the Beta mean).
+Each is a ``clear.rollout.acting.ActingPolicy`` (``encode`` / ``act(deterministic)`` / ``value`` /
+``env_actions``). Evaluation always acts with ``deterministic=True`` (the Beta mean).
 
 - ``finetuned``: a finetune checkpoint (``clear-policy/1``, residual or direct control), the
   ``FrozenVLAPolicy`` finetune trained, rebuilt by ``load_policy_checkpoint``.
@@ -22,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
@@ -40,6 +39,7 @@ from clear.models.checkpoint import (
 )
 from clear.models.policies import BASE_PLAN
 from clear.models.policy_checkpoint import POLICY_FORMAT, check_policy_env, load_policy_checkpoint
+from clear.rollout.acting import ActingPolicy
 
 EXPERT = "expert"  # the source string of the privileged expert
 KINDS = ("il", "finetuned", EXPERT)
@@ -48,23 +48,11 @@ MODES = {"il": "IL", "finetuned": "IL+RL", EXPERT: "privileged"}
 DEFAULT_SPEED_HORIZON_S = PolicyConfig().speed_horizon_s  # phi's horizon, finetune's default
 
 
-class ActingPolicy(Protocol):
-    """What the episode runner drives (``clear.models.acting.FrozenVLAPolicy`` is one)."""
-
-    def encode(self, observations: Sequence[Any]) -> Any: ...
-
-    def act(self, features: Any, deterministic: bool = False) -> tuple[Tensor, Tensor, Tensor]: ...
-
-    def value(self, features: Any) -> Tensor: ...
-
-    def env_actions(self, features: Any, actions: Tensor) -> list[np.ndarray]: ...
-
-
 @dataclass(frozen=True)
 class LoadedPolicy:
     """An acting policy and what the tables need to know about it."""
 
-    policy: ActingPolicy
+    policy: ActingPolicy[Any]
     kind: str  # one of KINDS
     source: str  # "expert" or the checkpoint path
     env_config: DriveEnvConfig  # the env it drives in (its action space)

@@ -19,11 +19,13 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Any
 
-from clear.config import ConfigError
+from clear.config import ConfigError, check
+from clear.envs import DriveEnvFactory
 from clear.envs.drive_env import DriveEnvConfig
 from clear.envs.routes import FAMILIES, route_family, suite_size
 from clear.eval.aggregate import summarize
-from clear.rollout.episode_runner import ActingPolicy, EpisodeJob, EpisodeRunner
+from clear.rollout.acting import ActingPolicy
+from clear.rollout.episode_runner import EpisodeJob, run_in_process
 
 VALIDATION_SUITE = "validation"
 VALIDATION_PROTOCOL = "leaderboard"  # the evaluation suites' episode rules: the curve predicts the table
@@ -47,18 +49,16 @@ class ValidationConfig:
     family: str | None = None
 
     def validate(self) -> None:
-        if self.every_samples < 0:
-            raise ConfigError(f"config key 'every_samples': must be >= 0 (0: off), got {self.every_samples}")
-        for key in ("routes", "seeds", "envs"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"config key '{key}': must be >= 1, got {getattr(self, key)}")
+        check(self, "every_samples", ge=0)  # 0: never
+        check(self, "routes", "seeds", "envs", ge=1)
         if self.family is not None and self.family not in FAMILIES:
-            raise ConfigError(f"config key 'family': {self.family!r} is not one of {', '.join(FAMILIES)} or null")
-        if self.first_route < 0 or len(self.route_ids()) < self.routes:
+            raise ConfigError(f"config key 'family': must be one of {', '.join(FAMILIES)} or null, got {self.family!r}")
+        check(self, "first_route", ge=0)
+        if len(self.route_ids()) < self.routes:
             raise ConfigError(
-                f"config key 'first_route': {self.routes} validation routes from {self.first_route} on"
+                f"config key 'first_route': {self.routes} validation routes from it on"
                 + (f" of family {self.family!r}" if self.family else "")
-                + f" are not all among the {suite_size(VALIDATION_SUITE)} validation routes"
+                + f" are not all among the {suite_size(VALIDATION_SUITE)} validation routes, got {self.first_route}"
             )
 
     def route_ids(self) -> list[int]:
@@ -88,21 +88,13 @@ class ValidationConfig:
         ]
 
 
-def drive_validation(policy: ActingPolicy, env: DriveEnvConfig, config: ValidationConfig) -> dict[str, float]:
+def drive_validation(policy: ActingPolicy[Any], env: DriveEnvConfig, config: ValidationConfig) -> dict[str, float]:
     """Drive the mini-suite with ``policy`` acting deterministically; ``val/*`` metrics for MLflow."""
-    # Imported here: the pool module pulls in Ray, which the module's config users do not need.
-    from clear.envs import DriveEnvFactory
-    from clear.rollout import SimPoolConfig
-    from clear.rollout.local_pool import LocalSimulatorPool
-
     env = replace(env, suite=VALIDATION_SUITE, protocol=VALIDATION_PROTOCOL, route_id=None)
     envs = min(config.envs, config.routes * config.seeds)
-    pool_config = SimPoolConfig(num_actors=1, envs_per_actor=envs, groups_per_actor=1, backend="local", autoreset=False)
-    pool = LocalSimulatorPool(pool_config, DriveEnvFactory(env))
-    try:
-        results = EpisodeRunner(pool, policy, deterministic=True, policy_name="validation").run(config.jobs())
-    finally:
-        pool.close()
+    results = run_in_process(
+        DriveEnvFactory(env), policy, config.jobs(), envs=envs, deterministic=True, policy_name="validation"
+    )
     return validation_metrics(summarize(results), [r.metrics for r in results])
 
 

@@ -1,4 +1,4 @@
-"""Acting in closed loop: the frozen VLA plus an RL actor-critic, as the rollout sampler sees them.
+"""Acting in closed loop: the frozen VLA plus an RL actor-critic, as every driver of a policy sees them.
 
 ``FrozenVLAPolicy`` is the paper's RL-time policy. Per env step, one batched VLA forward (frozen
 backbone, language path off) gives (h_t, P_hat, W_hat) -> ``policy_inputs`` = {h_t, u_hat}. The
@@ -10,6 +10,8 @@ drives it). The env executes:
 speed-waypoint spacing is the VLA's own (``VLAConfig.speed_waypoint_dt``, the dataset's labels.speed_dt,
 stored in its checkpoint): ``resolve_policy_config`` fills it in and refuses a config that disagrees.
 ``VectorPolicy`` is the same interface for plain Box observations (tests, orchestration benchmarks).
+Both are ``clear.rollout.acting.ActingPolicy`` (encode / act(deterministic) / value / env_actions),
+structurally: this layer sits below the rollout engine and does not import it.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from clear.config import ConfigError
+from clear.config import ConfigError, check, config_section
 from clear.models.policies import (
     BASE_PLAN,
     FEATURES,
@@ -56,18 +58,17 @@ class PolicyConfig:
     speed_horizon_s: float = 1.0  # phi averages the planned speed over this horizon [s] (a multiple of speed_dt)
 
     def validate(self) -> None:
-        if self.action_space not in ACTION_SPACES:
-            raise ConfigError(f"config key 'policy.action_space': {self.action_space!r} is not one of {ACTION_SPACES}")
-        for key in ("hidden", "layers"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"config key 'policy.{key}': must be >= 1, got {getattr(self, key)}")
-        for key in ("residual_lateral", "residual_speed", "speed_dt", "speed_horizon_s"):
-            if key == "speed_dt" and self.speed_dt is None:
-                continue  # taken from the VLA checkpoint (resolve_policy_config)
-            if not getattr(self, key) > 0:
-                raise ConfigError(f"config key 'policy.{key}': must be > 0, got {getattr(self, key)}")
-        if not self.init_concentration > 1:
-            raise ConfigError(f"config key 'policy.init_concentration': must be > 1, got {self.init_concentration}")
+        """Raise ``ConfigError`` naming the first bad key as ``policy.<key>`` (the stage's section name)."""
+        with config_section("policy"):
+            if self.action_space not in ACTION_SPACES:
+                wanted = " or ".join(repr(space) for space in ACTION_SPACES)
+                raise ConfigError(f"config key 'action_space': must be {wanted}, got {self.action_space!r}")
+            check(self, "hidden", "layers", ge=1)
+            check(self, "residual_lateral", "residual_speed", gt=0)
+            if self.speed_dt is not None:  # None: taken from the VLA checkpoint (resolve_policy_config)
+                check(self, "speed_dt", gt=0)
+            check(self, "speed_horizon_s", gt=0)
+            check(self, "init_concentration", gt=1)
 
 
 def resolve_policy_config(config: PolicyConfig, vla_config: Any, source: str) -> PolicyConfig:
@@ -125,7 +126,7 @@ def build_actor_critic(
 
 
 class FrozenVLAPolicy:
-    """The sampler's ``RolloutPolicy``: frozen VLA features once per step, the actor-critic on top."""
+    """The finetuned acting policy: frozen VLA features once per step, the actor-critic on top."""
 
     def __init__(
         self, vla: DrivingVLA, tokenizer: Any, agent: ActorCritic, config: PolicyConfig, anchors_x: Sequence[float]
@@ -172,7 +173,7 @@ class FrozenVLAPolicy:
 
 
 class VectorPolicy:
-    """``RolloutPolicy`` for Box observations and an ``MLPActorCritic`` (actions clipped for the env)."""
+    """The acting policy for Box observations and an ``MLPActorCritic`` (actions clipped for the env)."""
 
     def __init__(self, agent: MLPActorCritic, low: np.ndarray, high: np.ndarray):
         self.agent, self.low, self.high = agent, np.asarray(low), np.asarray(high)

@@ -19,7 +19,7 @@ actor-critic) runs on the learner, the envs on simulator nodes. Two ways to keep
 
 What the sampler guarantees (what the PPO update relies on):
 
-* Frozen features once per step: ``RolloutPolicy.encode`` (the VLA forward) runs once per env step,
+* Frozen features once per step: ``ActingPolicy.encode`` (the VLA forward) runs once per env step,
   batched over a group; the buffer stores its output, so PPO epochs never re-run the backbone.
 * Intact trajectories only: when the pool reports an episode lost (its simulator crashed), every step
   of that episode recorded in this rollout is dropped from the batch (``RolloutBuffer.drop_episode``);
@@ -42,35 +42,17 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol, TypeVar
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from clear.rl.buffer import Batch, Obs, ObsSpec, RolloutBuffer, map_obs
+from clear.rollout.acting import ActingPolicy
 from clear.rollout.local_pool import Pool
 from clear.rollout.step_batch import StepBatch
 from clear.rollout.stepper import CollectionConfig, build_stepper
-
-# The feature type a policy's encode returns and its act/value/env_actions take (a tensor, or a dict of them).
-ObsT = TypeVar("ObsT", bound=Obs)
-
-
-class RolloutPolicy(Protocol[ObsT]):
-    """What the sampler needs from the policy side (``clear.models.acting`` has the VLA one)."""
-
-    def encode(self, observations: Sequence[Any]) -> ObsT:
-        """Frozen features of raw env observations, batched (what the buffer stores)."""
-
-    def act(self, features: ObsT) -> tuple[Tensor, Tensor, Tensor]:
-        """(actions, logprobs, values) sampled by the current policy, each with batch dim first."""
-
-    def value(self, features: ObsT) -> Tensor:
-        """V(features), (B,)."""
-
-    def env_actions(self, features: ObsT, actions: Tensor) -> list[Any]:
-        """What each env executes for the sampled ``actions`` (e.g. the residual added to the VLA plan)."""
 
 
 @dataclass
@@ -131,7 +113,7 @@ class RolloutSampler:
     def __init__(
         self,
         pool: Pool,
-        policy: RolloutPolicy[Any],
+        policy: ActingPolicy[Any],
         num_steps: int,
         rollout_groups: int = 2,
         gamma: float = 0.99,
@@ -243,7 +225,7 @@ class _Collection:
         features = _cat_obs(parts)  # type: ignore[arg-type]
         began = time.perf_counter()
         with torch.no_grad():
-            actions, logprobs, values = sampler.policy.act(features)
+            actions, logprobs, values = sampler.policy.act(features)  # a draw: PPO samples
             env_actions = sampler.policy.env_actions(features, actions)
         self.act_seconds += time.perf_counter() - began
         out: dict[int, list[Any]] = {}

@@ -116,7 +116,12 @@ def learning_rate(config: PPOConfig, update: int, num_updates: int) -> float:
 
 
 class ActorCritic(Protocol):
-    """What ``ppo_update`` needs from an agent (an ``nn.Module``, possibly DDP-wrapped)."""
+    """What ``ppo_update`` needs from an agent (an ``nn.Module``, possibly DDP-wrapped): the learning side.
+
+    Not an acting policy (``clear.rollout.acting.ActingPolicy``): an acting policy wraps such an agent and
+    acts through its ``get_action_and_value`` / ``get_value``; PPO only re-evaluates the stored actions
+    through ``forward``, which is all a ``DistributedDataParallel`` wrapper exposes.
+    """
 
     def __call__(self, obs: Obs, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]: ...  # logprob, entropy, value
 

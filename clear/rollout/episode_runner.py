@@ -14,11 +14,11 @@ A job whose episode is lost to a simulator crash (``StepBatch.lost``) goes back 
 Results come back one per job, in job order; with a deterministic policy a job's result depends on its
 route, seed and policy only, not on which env drove it or when.
 
-Policy protocol (as ``clear.rl.collector.RolloutPolicy``, acting with ``deterministic``):
-``encode(observations) -> features``, ``act(features, deterministic) -> (actions, logprobs, values)``,
-``env_actions(features, actions) -> list``. A policy declaring ``observes = "expert_action"`` (the
-privileged expert) is handed each env's ``info["expert_action"]`` instead of its observation; the runner
-then resets and steps with ``with_expert=True``.
+The policy is a ``clear.rollout.acting.ActingPolicy`` acting with ``deterministic`` (default True:
+evaluation drives the mean); ``value`` is never called. A policy declaring ``observes = "expert_action"``
+(the privileged expert) is handed each env's ``info["expert_action"]`` instead of its observation; the
+runner then resets and steps with ``with_expert=True``. ``run_in_process`` drives jobs on in-process envs
+(no Ray): validation, the expert's suite scores, tests.
 """
 
 from __future__ import annotations
@@ -28,18 +28,20 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import torch
 
+from clear.rollout.acting import ActingPolicy, observes
 from clear.rollout.episode_result import IDENTITY_KEYS, EpisodeResult
-from clear.rollout.local_pool import Pool
+from clear.rollout.local_pool import LocalSimulatorPool, Pool
+from clear.rollout.pool_config import SimPoolConfig
+from clear.rollout.sim_host import EnvFactory
 from clear.rollout.step_batch import StepBatch
 from clear.rollout.stepper import CollectionConfig, ReadyStepper, Stepper, build_stepper
 
 log = logging.getLogger(__name__)
 
-OBSERVES = ("observation", "expert_action")  # what a policy's encode() is handed
 PROGRESS_LOGS = 10  # about this many progress lines per run
 
 
@@ -52,16 +54,6 @@ class EpisodeJob:
     seed: int
 
 
-class ActingPolicy(Protocol):
-    """What the runner needs from a policy (``observes`` is optional, default "observation")."""
-
-    def encode(self, observations: Sequence[Any]) -> Any: ...
-
-    def act(self, features: Any, deterministic: bool) -> tuple[Any, Any, Any]: ...
-
-    def env_actions(self, features: Any, actions: Any) -> list[Any]: ...
-
-
 class EpisodeRunner:
     """Drives ``EpisodeJob``s to completion on ``pool`` with ``policy`` (see module docstring).
 
@@ -72,7 +64,7 @@ class EpisodeRunner:
     def __init__(
         self,
         pool: Pool,
-        policy: ActingPolicy,
+        policy: ActingPolicy[Any],
         *,
         deterministic: bool = True,
         policy_name: str = "",
@@ -85,15 +77,13 @@ class EpisodeRunner:
                 "the episode runner needs a pool with autoreset off (SimPoolConfig.autoreset=false): an ended "
                 "episode must wait for its next job, not start a random one"
             )
-        observes = getattr(policy, "observes", "observation")
-        if observes not in OBSERVES:
-            raise ValueError(f"policy.observes must be one of {OBSERVES}, got {observes!r}")
+        observed = observes(policy)
         if max_requeues < 0:
             raise ValueError(f"max_requeues must be >= 0, got {max_requeues}")
         self.pool, self.policy = pool, policy
         self.deterministic, self.policy_name = deterministic, policy_name
         self.on_result, self.max_requeues = on_result, max_requeues
-        self.observes_expert = observes == "expert_action"
+        self.observes_expert = observed == "expert_action"
         # Default: two lanes, double-buffered; "completion" acts on whichever groups are ready.
         self.collection = collection if collection is not None else CollectionConfig()
         self.collection.validate()
@@ -114,6 +104,24 @@ class EpisodeRunner:
         missing = [jobs[j] for j, result in enumerate(drive.results) if result is None]
         assert not missing, f"the stepper stopped with jobs not driven: {missing}"  # the queue was drained
         return [result for result in drive.results if result is not None]
+
+
+def run_in_process(
+    env_factory: EnvFactory,
+    policy: ActingPolicy[Any],
+    jobs: Sequence[EpisodeJob],
+    *,
+    envs: int = 1,
+    **runner_options: Any,
+) -> list[EpisodeResult]:
+    """``jobs`` driven by ``policy`` on ``envs`` in-process envs (no Ray, no simulator actor); one result each.
+
+    The pool is one "actor" of ``envs`` envs in one group, autoreset off, closed afterwards;
+    ``runner_options`` go to ``EpisodeRunner`` (``deterministic``, ``policy_name``, ``on_result``, ...).
+    """
+    config = SimPoolConfig(num_actors=1, envs_per_actor=envs, groups_per_actor=1, backend="local", autoreset=False)
+    with LocalSimulatorPool(config, env_factory) as pool:
+        return EpisodeRunner(pool, policy, **runner_options).run(jobs)
 
 
 class _Drive:
