@@ -1,7 +1,8 @@
 """The privileged expert's closed-loop scores on the evaluation suites (DS, SR, RC, per ability).
 
-Prints one JSON object: for each suite, the aggregate table (clear.envs.suite_eval.aggregate) over
-all of its routes (or the first --routes), the wall time and the env steps driven.
+Prints one JSON object: for each suite, the aggregate table (clear.eval.aggregate.summarize) over
+all of its routes (or the first --routes), the wall time and the env steps driven. Route r is reset
+with seed + r and driven through the episode runner on one in-process env, as evaluation drives it.
 
     python benchmarks/expert_suites.py [--suites bench2drive longest6] [--routes N] [--seed 0]
                                        [--protocol leaderboard|train] [--quick]
@@ -20,9 +21,14 @@ import argparse  # noqa: E402
 import time  # noqa: E402
 
 from clear.benchmarking import emit, machine_info  # noqa: E402
+from clear.envs import DriveEnvFactory, make_env_config  # noqa: E402
 from clear.envs.protocol import PROTOCOLS  # noqa: E402
 from clear.envs.routes import suite_route_ids  # noqa: E402
-from clear.envs.suite_eval import EVAL_PROTOCOL, evaluate_suite  # noqa: E402
+from clear.eval.aggregate import summarize  # noqa: E402
+from clear.eval.policies import ExpertPolicy  # noqa: E402
+from clear.rollout.episode_runner import EpisodeJob, run_in_process  # noqa: E402
+
+EVAL_PROTOCOL = "leaderboard"  # the episode rules evaluation drives under (pipelines/evaluate.py)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -48,15 +54,18 @@ def main(argv: list[str] | None = None) -> dict:
         "suites": {},
     }
     for suite in args.suites:
-        ids = suite_route_ids(suite)[: args.routes] if args.routes else None
+        ids = suite_route_ids(suite)[: args.routes] if args.routes else suite_route_ids(suite)
+        jobs = [EpisodeJob(suite, route_id, args.seed + route_id) for route_id in ids]
+        env = DriveEnvFactory(make_env_config(suite=suite, protocol=args.protocol))
         started = time.perf_counter()
-        summary, results = evaluate_suite(suite, route_ids=ids, seed=args.seed, protocol=args.protocol)
+        results = run_in_process(env, ExpertPolicy(), jobs, policy_name="expert")
+        summary = summarize(results)
         summary["wall_s"] = time.perf_counter() - started
-        summary["env_steps"] = int(sum(r["steps"] for r in results))
+        summary["env_steps"] = int(sum(r.metrics["steps"] for r in results))
         summary["failed_routes"] = [
-            {"route_id": r["route_id"], "termination": r["termination"], "driving_score": r["driving_score"]}
+            {"route_id": r.route_id, **{key: r.metrics[key] for key in ("termination", "driving_score")}}
             for r in results
-            if not r["success"]
+            if not r.metrics["success"]
         ]
         report["suites"][suite] = summary
     emit(report)

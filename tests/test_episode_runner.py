@@ -19,9 +19,8 @@ import torch
 from gymnasium import spaces
 
 from clear.envs import DriveEnv, DriveEnvFactory, make_env_config
-from clear.envs.suite_eval import run_route
 from clear.rollout import LocalSimulatorPool, SimPoolConfig, SimulatorPool
-from clear.rollout.episode_result import EpisodeResult
+from clear.rollout.episode_result import IDENTITY_KEYS, EpisodeResult
 from clear.rollout.episode_runner import EpisodeJob, EpisodeRunner
 from clear.rollout.stepper import CollectionConfig
 
@@ -35,7 +34,8 @@ DRIVE_CONFIG = make_env_config(suite=SUITE, protocol="leaderboard", image_width=
 
 
 class ExpertPolicy:
-    """The privileged expert behind the acting interface: it observes the expert's action."""
+    """The privileged expert behind the acting protocol: it observes the expert's action (no ``value``:
+    the runner never calls it)."""
 
     observes = "expert_action"
 
@@ -79,6 +79,16 @@ def jobs_of(routes, seed=100) -> list[EpisodeJob]:
     return [EpisodeJob(SUITE, r, seed + k) for k, r in enumerate(routes)]
 
 
+def expert_episode_by_hand(env: DriveEnv, job: EpisodeJob) -> EpisodeResult:
+    """The reference: ``job`` driven on one env in a plain loop, the expert's action at every step."""
+    env.reset(seed=job.seed, options={"route_id": job.route_id})
+    while True:
+        _, _, terminated, truncated, info = env.step(env.expert_action())
+        if terminated or truncated:
+            metrics = {k: v for k, v in info["episode_metrics"].items() if k not in IDENTITY_KEYS}
+            return EpisodeResult(job.suite, job.route_id, env.spec_route.ability, job.seed, "expert", metrics)
+
+
 def test_expert_jobs_drive_to_completion_one_result_each_in_job_order():
     jobs = jobs_of(ROUTES)  # 5 jobs on 2 envs
     progress = []
@@ -94,11 +104,10 @@ def test_expert_jobs_drive_to_completion_one_result_each_in_job_order():
     assert progress == [(k, 5) for k in range(1, 6)]
     assert all(isinstance(r, EpisodeResult) and "ability_success" in r.metrics for r in results)
     assert all(r.metrics["termination"] == "route_completed" for r in results)
-    # The expert's episode through the pool is the one run_route drives serially on that route and seed.
+    # The expert's episode through the pool is the one a plain loop drives on that route and seed.
     env = DriveEnv(DRIVE_CONFIG)
     for job, result in zip(jobs[:2], results[:2], strict=True):
-        serial = run_route(env, job.route_id, lambda e, obs: e.expert_action(), job.seed)
-        assert EpisodeResult.from_metrics(serial, suite=SUITE, policy="expert") == result
+        assert expert_episode_by_hand(env, job) == result
 
 
 def test_results_are_deterministic_and_independent_of_the_pool_size():

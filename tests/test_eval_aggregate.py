@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 
-from clear.envs.suite_eval import aggregate
 from clear.eval import (
     EpisodeResult,
     bootstrap_ci,
@@ -96,13 +95,13 @@ def test_per_ability_tables_and_the_ability_pass():
     assert "abilities" not in summarize([episode(0)])
 
 
-def test_suite_eval_aggregate_is_the_same_aggregation_with_its_keys():
+def test_flat_metric_rows_aggregate_into_the_table_keys():
     rows = [
         {**episode(0, ability="merging", ability_success=True).metrics, "route_id": 0, "ability": "merging"},
         {**episode(1, ds=40.0, ability="give_way").metrics, "route_id": 1, "ability": "give_way", "seed": 3},
     ]
     rows[1]["ability_success"] = False
-    table = aggregate(rows, suite="bench2drive")
+    table = summarize(EpisodeResult.from_metrics(row, suite="bench2drive") for row in rows)
     for key in (
         "routes",
         "driving_score",
@@ -117,7 +116,12 @@ def test_suite_eval_aggregate_is_the_same_aggregation_with_its_keys():
     ):
         assert key in table, key
     assert table["routes"] == 2 and table["driving_score"] == pytest.approx(70.0)
-    assert table == summarize(EpisodeResult.from_metrics(row, suite="bench2drive") for row in rows)
+    # The same table as of the results built directly: the row's identity keys become the result's.
+    direct = [
+        episode(0, ability="merging", ability_success=True),
+        episode(1, seed=3, ds=40.0, ability="give_way", ability_success=False),
+    ]
+    assert table == summarize(direct)
     assert EpisodeResult.from_metrics(rows[1], suite="bench2drive").seed == 3
     assert "route_id" not in EpisodeResult.from_metrics(rows[0]).metrics
 

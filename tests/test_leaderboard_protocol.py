@@ -5,10 +5,12 @@ import pytest
 from highway_env.vehicle.kinematics import Vehicle
 
 from clear.config import ConfigError
-from clear.envs import make_env
+from clear.envs import DriveEnvFactory, make_env, make_env_config
 from clear.envs.metrics import EpisodeMetrics, min_speed_factor
 from clear.envs.protocol import CollisionLog
-from clear.envs.suite_eval import ability_success, evaluate_suite
+from clear.eval.aggregate import summarize
+from clear.eval.policies import ExpertPolicy
+from clear.rollout.episode_runner import EpisodeJob, run_in_process
 
 KEEP_SPEED = np.array([0.0, 0.0, 0.0, 0.0, 20.0])  # waypoint command: straight on at 20 m/s
 
@@ -186,15 +188,17 @@ def test_traffic_sign_ability_rule():
     assert zone_end == pytest.approx(segments[0].length + segments[1].length)
     failed = {"success": False, "infractions": {"speeding": 0}}
     env.progress = zone_end + 9.0
-    assert ability_success(env, failed)
-    assert not ability_success(env, {"success": False, "infractions": {"speeding": 1}})
+    assert env.ability_success(failed)
+    assert not env.ability_success({"success": False, "infractions": {"speeding": 1}})
     env.progress = zone_end + 5.0
-    assert not ability_success(env, failed)
+    assert not env.ability_success(failed)
 
 
 def test_suite_evaluation_uses_the_leaderboard_protocol():
-    summary, results = evaluate_suite("bench2drive", route_ids=[20], seed=0)
-    assert results[0]["protocol"] == "leaderboard"
+    env = DriveEnvFactory(make_env_config(suite="bench2drive", protocol="leaderboard"))  # as evaluation drives it
+    results = run_in_process(env, ExpertPolicy(), [EpisodeJob("bench2drive", 20, 20)], policy_name="expert")
+    summary = summarize(results)
+    assert results[0].metrics["protocol"] == "leaderboard"
     assert "ability_success_rate" in summary and "driving_score_lb20" in summary
 
 

@@ -46,7 +46,7 @@ at lane joins). Bench2Drive's Traffic_Signs ability passes a route that succeeds
 the first junction plus 8 route waypoints with no red-light or stop infraction. For our speed-limit
 zones the same rule reads: a ``traffic_sign`` route passes when it succeeds, or when the ego's
 progress got 8 m past the end of the first reduced speed-limit zone with no speeding infraction
-(``suite_eval``: ``ability_success``). Efficiency = ego speed / surrounding traffic speed x 100
+(``DriveEnv.ability_success``). Efficiency = ego speed / surrounding traffic speed x 100
 (vehicles within 50 m, heading along the ego). Comfort = share of 20-step windows whose kinematics
 stay within Bench2Drive's (nuPlan) comfort bounds.
 """

@@ -42,7 +42,7 @@ TABLE_METRICS: dict[str, tuple[str, float]] = {
     "comfort": ("comfort", 1.0),
     "ability_success_rate": ("ability_success", 100.0),
 }
-# Only episodes driven by ``suite_eval.run_route`` carry Bench2Drive's ability pass; where any episode of
+# Only episodes whose env computes Bench2Drive's ability pass carry it (DriveEnv does); where any episode of
 # a table lacks it, the table leaves the number out rather than average a subset.
 OPTIONAL_METRICS = frozenset({"ability_success_rate"})
 CONFIDENCE = 0.95

@@ -1,7 +1,7 @@
 """One closed-loop evaluation episode: which route, ability, seed and policy it was, and its metrics.
 
 ``EpisodeResult.metrics`` is the env's ``info["episode_metrics"]`` (``clear.envs.metrics.EpisodeMetrics.
-summary``) plus Bench2Drive's ``ability_success`` where the driver computed it (``suite_eval.run_route``).
+summary``), Bench2Drive's ``ability_success`` included where the env computes it (``DriveEnv.ability_success``).
 A route is identified by ``(suite, route_id)``; seeds are evaluation seeds of that route.
 
 Two serialised forms: ``to_dict`` / ``from_dict`` keep ``metrics`` nested (a JSON record), ``to_row`` /
@@ -49,7 +49,7 @@ class EpisodeResult:
         seed: int | None = None,
         policy: str | None = None,
     ) -> EpisodeResult:
-        """A ``run_route``-style row (episode metrics with ``route_id``, ``ability`` and perhaps ``suite``,
+        """A flat row (episode metrics with ``route_id``, ``ability`` and perhaps ``suite``,
         ``seed``, ``policy`` mixed in); the keyword arguments fill or override the row's identity."""
         if row.get("route_id") is None:
             raise ValueError(f"an episode result needs its route_id; the row has keys {sorted(row)}")
