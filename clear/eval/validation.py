@@ -55,10 +55,10 @@ class ValidationConfig:
             raise ConfigError(f"config key 'family': must be one of {', '.join(FAMILIES)} or null, got {self.family!r}")
         check(self, "first_route", ge=0)
         if len(self.route_ids()) < self.routes:
+            family = f" of family {self.family!r}" if self.family else ""
             raise ConfigError(
-                f"config key 'first_route': {self.routes} validation routes from it on"
-                + (f" of family {self.family!r}" if self.family else "")
-                + f" are not all among the {suite_size(VALIDATION_SUITE)} validation routes, got {self.first_route}"
+                f"config key 'first_route': must leave {self.routes} validation routes{family} from it on "
+                f"among the suite's {suite_size(VALIDATION_SUITE)}, got {self.first_route}"
             )
 
     def route_ids(self) -> list[int]:
