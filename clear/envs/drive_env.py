@@ -42,7 +42,8 @@ from clear.envs.protocol import PROTOCOLS, CollisionLog, contact_events, resolve
 from clear.envs.reward import RewardConfig, progress_term, soft_penalties, step_reward
 from clear.envs.roads import RouteGeometry
 from clear.envs.routes import SUITES, RouteSpec, make_route, suite_size
-from clear.envs.scenarios import NonReversing, TrafficConfigView, TrafficManager
+from clear.envs.scenarios import TrafficConfigView, TrafficManager
+from clear.envs.traffic_vehicles import NonReversing
 
 if TYPE_CHECKING:  # for annotations only: expert_action() imports the expert lazily
     from clear.envs.expert import PrivilegedExpert
