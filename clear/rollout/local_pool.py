@@ -17,15 +17,15 @@ import os
 from collections.abc import Sequence
 from typing import Any
 
-from clear.rollout.pool_layout import PoolLayout
-from clear.rollout.sim_host import EnvFactory, SimulatorHost, StepReply, derive_seed
+from clear.rollout.pool_base import SimulatorPoolBase
+from clear.rollout.sim_host import EnvFactory, SimulatorHost, StepReply
 from clear.rollout.sim_pool import SimPoolConfig, SimulatorPool
 from clear.rollout.step_batch import EpisodeBook, Rows, StepBatch
 
 LOCAL_NODE = "local"  # placement() of an in-process "actor"
 
 
-class LocalSimulatorPool(PoolLayout):
+class LocalSimulatorPool(SimulatorPoolBase):
     """``num_actors`` x ``envs_per_actor`` envs in this process, with ``SimulatorPool``'s interface.
 
     The Ray-only settings of ``SimPoolConfig`` (resources, restarts, timeouts) do not apply.
@@ -56,20 +56,11 @@ class LocalSimulatorPool(PoolLayout):
         """Always zeros: an in-process pool has no crash recovery."""
         return [0] * self.num_actors
 
-    @property
-    def in_flight(self) -> list[int]:
-        """Groups with a step submitted and not yet collected."""
-        return sorted(self._pending)
-
     # --- stepping ----------------------------------------------------------------------------------
 
     def reset(self, seed: int | None = None, return_info: bool = False) -> list[Any] | tuple[list[Any], list[dict]]:
         """Reset all envs (env g gets ``derive_seed(seed, g)``); every env starts a new episode."""
-        self._require_open()
-        if self._pending:
-            raise RuntimeError(f"reset() with steps in flight on groups {self.in_flight}; collect() them first")
-        self._check_seed(seed)
-        roots = [derive_seed(seed, g) for g in range(self.num_envs)]
+        roots = self._start_reset(seed)
         replies = [item for a, host in enumerate(self._hosts) for item in host.reset(self._actor_slice(roots, a))]
         self._book.reset(range(self.num_envs), roots)
         obs, infos = [o for o, _ in replies], [info for _, info in replies]
@@ -83,8 +74,7 @@ class LocalSimulatorPool(PoolLayout):
         with_expert: bool = False,
     ) -> tuple[list[Any], list[dict]]:
         """Reset just the envs ``env_indices`` (see ``SimulatorPool.reset_envs``)."""
-        self._require_open()
-        envs, seeds, options = self._check_reset_args(env_indices, seeds, options, busy_groups=self._pending)
+        envs, seeds, options = self._start_reset_envs(env_indices, seeds, options)
         results: list[tuple[Any, dict]] = []
         for i, g in enumerate(envs):  # one env per call keeps the rows in the caller's order
             a = self.actor_of(g)
@@ -95,11 +85,7 @@ class LocalSimulatorPool(PoolLayout):
 
     def step(self, actions: Sequence[Any], with_expert: bool = False) -> StepBatch:
         """Step every env once with ``actions`` (flat, actor-major; None skips an env)."""
-        self._require_open()
-        self._check_all_actions(actions)
-        self._book.check_actions(range(self.num_envs), actions)
-        if self._pending:
-            raise RuntimeError(f"step() with steps in flight on groups {self.in_flight}; collect() them first")
+        self._start_step(actions)
         rows = Rows()
         for a, host in enumerate(self._hosts):
             self._book.add_step_rows(rows, self.env_range(a), host.step(self._actor_slice(actions, a), with_expert))
@@ -107,20 +93,12 @@ class LocalSimulatorPool(PoolLayout):
 
     def submit_step(self, group_index: int, actions: Sequence[Any], with_expert: bool = False) -> None:
         """Step group ``group_index`` now (one action per env; None skips one); ``collect`` returns its rows."""
-        self._require_open()
-        self._check_group_actions(group_index, actions)
-        if group_index in self._pending:
-            raise RuntimeError(f"group {group_index} already has a step in flight; collect() it first")
-        self._book.check_actions(self.group_env_range(group_index), actions)
-        actor_index, g = divmod(group_index, self.groups_per_actor)
-        self._pending[group_index] = self._hosts[actor_index].step(actions, with_expert, self._group_slots[g])
+        actor_index, slots = self._start_group_step(group_index, actions)
+        self._pending[group_index] = self._hosts[actor_index].step(actions, with_expert, slots)
 
     def wait(self, group_indices: Sequence[int], num_returns: int = 1, timeout: float | None = None) -> list[int]:
         """Every submitted group is ready: the first ``num_returns`` of ``group_indices``."""
-        groups = self._check_in_flight(group_indices, self._pending)
-        if not 1 <= num_returns <= len(groups):
-            raise ValueError(f"num_returns must be in [1, {len(groups)}], got {num_returns}")
-        return groups[:num_returns]
+        return self._check_wait(group_indices, num_returns)[:num_returns]
 
     def collect(self, group_indices: Sequence[int], timeout_s: float | None = None) -> StepBatch:
         """The rows of the submitted steps of ``group_indices``, in that order (already computed: no timeout)."""
@@ -157,26 +135,10 @@ class LocalSimulatorPool(PoolLayout):
         self._require_open()
         return [host.timing() for host in self._hosts]
 
-    def close(self) -> None:
-        """Close every env. Safe to call twice."""
-        if self._closed:
-            return
-        self._closed = True
-        self._pending.clear()
+    def _release(self) -> None:
+        """Close every env (``close``)."""
         for host in self._hosts:
             host.close()
-
-    def __enter__(self) -> LocalSimulatorPool:
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
-
-    # --- internals ---------------------------------------------------------------------------------
-
-    def _require_open(self) -> None:
-        if self._closed:
-            raise RuntimeError("the simulator pool is closed")
 
 
 Pool = SimulatorPool | LocalSimulatorPool

@@ -47,7 +47,7 @@ from ray.exceptions import ActorUnavailableError, GetTimeoutError, RayActorError
 
 from clear.config import ConfigError
 from clear.rollout.pool_config import SimPoolConfig
-from clear.rollout.sim_host import EnvFactory, SimulatorActor, derive_seed
+from clear.rollout.sim_host import EnvFactory, SimulatorActor
 from clear.rollout.sim_recovery import ActorRecovery, SimulatorUnavailable, _Call, _Failure
 from clear.rollout.step_batch import EpisodeBook, Rows, StepBatch
 
@@ -118,20 +118,11 @@ class SimulatorPool(ActorRecovery):
         """Crashes / hangs the pool has recovered from, per actor."""
         return list(self._restarts)
 
-    @property
-    def in_flight(self) -> list[int]:
-        """Groups with a step submitted and not yet collected."""
-        return sorted(self._pending)
-
     # --- stepping ----------------------------------------------------------------------------------
 
     def reset(self, seed: int | None = None, return_info: bool = False) -> list[Any] | tuple[list[Any], list[dict]]:
         """Reset all envs (env g gets ``derive_seed(seed, g)``); every env starts a new episode."""
-        self._require_open()
-        if self._pending:
-            raise RuntimeError(f"reset() with steps in flight on groups {self.in_flight}; collect() them first")
-        self._check_seed(seed)
-        roots = [derive_seed(seed, g) for g in range(self.num_envs)]
+        roots = self._start_reset(seed)
         refs = [actor.reset.remote(self._actor_slice(roots, a)) for a, actor in enumerate(self._actors)]
         obs: list[Any] = []
         infos: list[dict] = []
@@ -163,8 +154,7 @@ class SimulatorPool(ActorRecovery):
         has a step in flight cannot be reset (collect it first). An actor found dead or restarted here is
         recovered (its other envs reported lost as in ``collect``) and the reset is done on the new process.
         """
-        self._require_open()
-        envs, seeds, options = self._check_reset_args(env_indices, seeds, options, busy_groups=self._pending)
+        envs, seeds, options = self._start_reset_envs(env_indices, seeds, options)
         positions: dict[int, list[int]] = {}  # actor -> positions in envs, one call each
         for i, g in enumerate(envs):
             positions.setdefault(self.actor_of(g), []).append(i)
@@ -200,12 +190,7 @@ class SimulatorPool(ActorRecovery):
         (one Ray round trip instead of ``groups_per_actor``); rows, crash handling and lost-episode
         reporting are exactly those of submitting and collecting every group.
         """
-        self._require_open()
-        self._check_all_actions(actions)
-        self._book.check_actions(range(self.num_envs), actions)
-        busy = [q for q in range(self.num_groups) if q in self._pending]
-        if busy:
-            raise RuntimeError(f"step() with steps in flight on groups {busy}; collect() them first")
+        self._start_step(actions)
         m = self.envs_per_group
         for a in range(self.num_actors):
             groups = self.actor_groups(a)
@@ -225,19 +210,14 @@ class SimulatorPool(ActorRecovery):
         ``ray.wait`` (it is a ready placeholder when the group's envs were lost: see ``sim_recovery``).
         A ``None`` action skips its env (an inactive row).
         """
-        self._require_open()
-        self._check_group_actions(group_index, actions)
-        if group_index in self._pending:
-            raise RuntimeError(f"group {group_index} already has a step in flight; collect() it first")
-        self._book.check_actions(self.group_env_range(group_index), actions)
-        actor_index, g = divmod(group_index, self.groups_per_actor)
+        actor_index, slots = self._start_group_step(group_index, actions)
         lost = self._lost_idle.get(group_index)
         if lost is not None:  # its episodes were reset by a recovery: report the loss instead of stepping
             if with_expert and not lost.with_expert:
-                self._attach_experts(lost, actor_index, self._group_slots[g])
+                self._attach_experts(lost, actor_index, slots)
             self._pending[group_index] = _Call(None, with_expert, self._lost_idle.pop(group_index))
             return ray.put(None)
-        ref = self._actors[actor_index].step.remote(actions, with_expert, self._group_slots[g])
+        ref = self._actors[actor_index].step.remote(actions, with_expert, slots)
         self._pending[group_index] = _Call(ref, with_expert)
         return ref
 
@@ -246,9 +226,7 @@ class SimulatorPool(ActorRecovery):
 
         Like ``ray.wait``: at most ``num_returns`` groups, in the given order; fewer after ``timeout``.
         """
-        groups = self._check_in_flight(group_indices, self._pending)
-        if not 1 <= num_returns <= len(groups):
-            raise ValueError(f"num_returns must be in [1, {len(groups)}], got {num_returns}")
+        groups = self._check_wait(group_indices, num_returns)
         ready = {q for q in groups if self._pending[q].lost is not None}
         live: dict[ray.ObjectRef, list[int]] = {}  # one call may carry several groups (see step)
         for q in groups:
@@ -338,24 +316,14 @@ class SimulatorPool(ActorRecovery):
                 replies.append(None)
         return replies
 
-    def close(self) -> None:
-        """Kill all actors (no restart). Safe to call twice."""
-        if self._closed:
-            return
-        self._closed = True
-        self._pending.clear()
+    def _release(self) -> None:
+        """Kill all actors, no restart (``close``)."""
         self._lost_idle.clear()
         for actor in self._actors:
             try:
                 ray.kill(actor, no_restart=True)
             except Exception:  # noqa: BLE001 - already dead or Ray already shut down
                 pass
-
-    def __enter__(self) -> SimulatorPool:
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
 
     # --- internals ---------------------------------------------------------------------------------
 
@@ -388,7 +356,3 @@ class SimulatorPool(ActorRecovery):
                 f"{method}() got no reply from all actors within {self.config.step_timeout_s}s"
             ) from error
         return [item for reply in replies for item in reply] if flatten else replies
-
-    def _require_open(self) -> None:
-        if self._closed:
-            raise RuntimeError("the simulator pool is closed")

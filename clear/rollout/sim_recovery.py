@@ -32,8 +32,8 @@ from typing import Any
 import ray
 from ray.exceptions import ActorDiedError, ActorUnavailableError, GetTimeoutError, RayActorError
 
+from clear.rollout.pool_base import SimulatorPoolBase
 from clear.rollout.pool_config import SimPoolConfig
-from clear.rollout.pool_layout import PoolLayout
 from clear.rollout.sim_host import EnvsNotReset, derive_seed, gcs_actor_field
 from clear.rollout.step_batch import EpisodeBook, LostEpisode, Rows
 from clear.sim_link import SimulatorLost
@@ -97,7 +97,7 @@ class _Call:
         return self.ref
 
 
-class ActorRecovery(PoolLayout):
+class ActorRecovery(SimulatorPoolBase):
     """Reply gathering and lost-actor recovery of ``SimulatorPool`` (see module docstring)."""
 
     config: SimPoolConfig
