@@ -11,12 +11,13 @@ from typing import Any
 
 import gymnasium
 
-from clear.envs.drive_env import BACKENDS, COMMANDS, DriveEnv, DriveEnvConfig, make_env_config, route_count
+from clear.envs.drive_env import BACKENDS, COMMANDS, DriveEnvConfig, make_env_config, route_count
+from clear.envs.highway_drive import DriveEnv
 
 ENV_ID = "clear/Drive-v0"
 
 if ENV_ID not in gymnasium.registry:
-    gymnasium.register(id=ENV_ID, entry_point="clear.envs.drive_env:DriveEnv", disable_env_checker=True)
+    gymnasium.register(id=ENV_ID, entry_point="clear.envs.highway_drive:DriveEnv", disable_env_checker=True)
 
 
 def make_env(

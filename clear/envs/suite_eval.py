@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from clear.envs.drive_env import DriveEnv, make_env_config
+from clear.envs.drive_env import make_env_config
+from clear.envs.highway_drive import DriveEnv
 from clear.envs.routes import suite_route_ids
 from clear.eval.aggregate import summarize
 from clear.rollout.episode_result import EpisodeResult

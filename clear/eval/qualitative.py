@@ -25,7 +25,8 @@ from torch import Tensor
 
 from clear.atomic import atomic_output
 from clear.envs.camera import WAYPOINT_COLORS
-from clear.envs.drive_env import DriveEnv, DriveEnvConfig
+from clear.envs.drive_env import DriveEnvConfig
+from clear.envs.highway_drive import DriveEnv
 from clear.envs.recording import write_video
 from clear.models.policies import BASE_PLAN
 

@@ -648,7 +648,7 @@ class CarlaDriveEnv(gym.Env):
         return world_to_ego(points, position, math.degrees(heading))
 
     def _observation(self) -> dict:
-        from clear.envs.drive_env import COMMANDS
+        from clear.envs.drive_env import drive_prompt
 
         position, heading, speed = self._pose()
         speed_limit = self._speed_limit()
@@ -659,10 +659,7 @@ class CarlaDriveEnv(gym.Env):
             "target_points": self.target_points(position, heading).astype(np.float32),
             "command": command,
             "speed_limit": np.array([speed_limit], dtype=np.float32),
-            "prompt": (
-                f"Current speed: {speed:.1f} m/s. Speed limit: {speed_limit * 3.6:.0f} km/h. "
-                f"Command: {COMMANDS[command]}. What should the ego vehicle do next?"
-            ),
+            "prompt": drive_prompt(speed, speed_limit, command),
         }
 
     def _info(self) -> dict:
