@@ -1,4 +1,4 @@
-"""CARLA server supervision (clear/cluster/carla_servers.py) and the infra/carla/ templates, with no CARLA.
+"""CARLA server supervision (clear/cluster/carla_servers/) and the infra/carla/ templates, with no CARLA.
 
 The servers are a fake: a small Python script (written into tmp_path, run through its shebang as the real
 CarlaUE4.sh would be) that reads ``-carla-rpc-port=P``, records its argv / CUDA_VISIBLE_DEVICES / pid,
@@ -27,16 +27,10 @@ from pathlib import Path
 import psutil
 import pytest
 
-from clear.cluster.carla_servers import (
-    PORTS_PER_SERVER,
-    REAP_AFTER_KILL_S,
-    CarlaServersConfig,
-    CarlaServerSupervisor,
-    PortInUseError,
-    main,
-    port_in_use,
-    server_specs,
-)
+from clear.cluster.carla_servers.cli import main
+from clear.cluster.carla_servers.config import PORTS_PER_SERVER, CarlaServersConfig, server_specs
+from clear.cluster.carla_servers.processes import REAP_AFTER_KILL_S, PortInUseError, port_in_use
+from clear.cluster.carla_servers.supervisor import CarlaServerSupervisor
 from clear.config import ConfigError
 from clear.sim_link import backoff_delay, server_alive
 

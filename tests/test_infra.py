@@ -144,7 +144,7 @@ def test_the_carla_launcher_is_the_base_cluster_plus_carla_on_the_simulator_node
 def test_the_carla_launchers_servers_are_the_ones_the_env_and_the_fit_check_expect(tmp_path, capsys):
     """The supervisor's command line parses (as the CLI parses it) into one server per env slot: as many
     as a node's GPUs x 2, on the ports CarlaDriveEnv connects to; the paper pipeline on CARLA then fits."""
-    from clear.cluster.carla_servers import _build_parser, load_cli_config, main
+    from clear.cluster.carla_servers.cli import _build_parser, load_cli_config, main
     from clear.envs.carla.config import CarlaBackendConfig
 
     simulators = _yaml(LAUNCHER_CARLA)["available_node_types"]["simulator_v100"]

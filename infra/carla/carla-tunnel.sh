@@ -12,7 +12,7 @@
 # purpose: the sensor stream token a CARLA server hands out carries its streaming port, which the client
 # then dials on the rpc host (127.0.0.1 here).
 #
-# The layout must match the supervisor's (clear/cluster/carla_servers.py) on the CARLA host:
+# The layout must match the supervisor's (clear/cluster/carla_servers/) on the CARLA host:
 #   CARLA_BASE_PORT    rpc port of server 0           (default 2000; supervisor: base_port)
 #   CARLA_SERVERS      number of servers on the host  (default 2;    supervisor: len(gpus) x servers_per_gpu)
 #   CARLA_PORT_STRIDE  distance between rpc ports     (default 4;    supervisor: port_stride)
