@@ -30,7 +30,9 @@ from clear.benchmarking import emit, machine_info
 from clear.models.lora import parameter_counts
 from clear.models.synthetic import synthetic_observation
 from clear.models.tokenizer import train_tokenizer
-from clear.models.vla import VLAConfig, build_vla, internvl3_1b_backbone_config, vla_loss
+from clear.models.vla import build_vla, vla_loss
+from clear.models.vla_backbone import internvl3_1b_backbone_config
+from clear.models.vla_config import VLAConfig
 
 ANSWERS = [
     "Keep the lane and hold speed.",

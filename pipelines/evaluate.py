@@ -414,7 +414,7 @@ class EvaluateRecipe:
 
     def _check_open_loop(self, payloads: dict[str, dict | None]) -> dict[str, Any]:
         from clear.data.shards import DatasetError, read_manifest, verify_shards
-        from clear.models.vla import VLAConfig
+        from clear.models.vla_config import VLAConfig
 
         cfg = self.config.open_loop
         try:

@@ -573,7 +573,7 @@ class FinetuneRecipe:
         from clear.data.shards import sha256_file
         from clear.models.acting import resolve_policy_config
         from clear.models.checkpoint import read_checkpoint
-        from clear.models.vla import local_pretrained_folder
+        from clear.models.vla_backbone import local_pretrained_folder
 
         cfg = self.config
         ensure_local(cfg.pretrain_checkpoint, cfg.runs_root)  # pretrained on another node: from the store

@@ -41,7 +41,7 @@ from clear.config import (
 )
 from clear.data.shards import DatasetError, Sample, load_split, load_tokenizer_json, read_manifest, verify_shards
 from clear.envs.open_loop import open_loop_metrics
-from clear.models.vla import VLAConfig
+from clear.models.vla_config import VLAConfig
 from clear.runs.job_paths import check_stage_paths, resolve_runs_root
 from clear.runs.shared_storage import check_shared_storage
 from clear.runs.stages import (
@@ -436,7 +436,7 @@ class PretrainRecipe:
 
     def learner_inputs(self) -> dict[str, str]:
         """What every learner reads, by config key: the dataset and the base weights' folder (InternVL3-1B)."""
-        from clear.models.vla import local_pretrained_folder
+        from clear.models.vla_backbone import local_pretrained_folder
 
         inputs = {"data_dir": self.config.data_dir}
         base = local_pretrained_folder(self.config.model.preset, self.config.model.pretrained_path)

@@ -20,7 +20,7 @@ from clear.models.checkpoint import CheckpointError, read_checkpoint, save_check
 from clear.models.policies import BASE_PLAN, FEATURES, base_speed
 from clear.models.policy_checkpoint import DRIVING_SETTINGS, load_policy_checkpoint, save_policy_checkpoint
 from clear.models.synthetic import save_tiny_random_vla, tiny_random_vla
-from clear.models.vla import VLAConfig
+from clear.models.vla_config import VLAConfig
 from clear.rl import MLPActorCritic
 
 
@@ -144,7 +144,8 @@ def test_speed_dt_comes_from_the_vla_and_a_mismatch_names_the_key():
 
 def test_frozen_policy_reads_the_plan_at_the_vla_s_waypoint_spacing():
     torch.manual_seed(0)
-    from clear.models.vla import build_tokenizer, build_vla
+    from clear.models.vla import build_vla
+    from clear.models.vla_backbone import build_tokenizer
 
     config = VLAConfig(speed_waypoint_dt=0.5, num_speed_waypoints=6)
     tokenizer = build_tokenizer(config, ["Follow the lane."])

@@ -35,7 +35,7 @@ from clear.envs.labels import LabelConfig
 from clear.envs.reward import RewardConfig
 from clear.eval.validation import ValidationConfig
 from clear.models.acting import PolicyConfig
-from clear.models.vla import VLAConfig
+from clear.models.vla_config import VLAConfig
 from clear.rl.ppo import PPOConfig
 from clear.rollout.preemption import PreemptionConfig
 from clear.rollout.sim_pool import SimPoolConfig

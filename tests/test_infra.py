@@ -258,7 +258,7 @@ def test_full_paper_config_is_the_paper_stage_configs(job_config):
 
 
 def test_paper_configs_feed_the_vla_the_papers_two_448_tiles(job_config):
-    from clear.models.vla import internvl3_1b_backbone_config
+    from clear.models.vla_backbone import internvl3_1b_backbone_config
 
     tile = internvl3_1b_backbone_config().vision_config.image_size  # InternViT-300M-448px
     tile = tile[0] if isinstance(tile, (list, tuple)) else tile

@@ -13,14 +13,9 @@ from clear.models.checkpoint import CheckpointError, load_checkpoint, read_check
 from clear.models.lora import parameter_counts
 from clear.models.synthetic import synthetic_observation
 from clear.models.tokenizer import special_token_ids, tokenizer_from_json, tokenizer_to_json, train_tokenizer
-from clear.models.vla import (
-    DrivingVLA,
-    PretrainedWeightsNotFoundError,
-    VLAConfig,
-    build_vla,
-    internvl3_1b_backbone_config,
-    vla_loss,
-)
+from clear.models.vla import DrivingVLA, build_vla, vla_loss
+from clear.models.vla_backbone import PretrainedWeightsNotFoundError, internvl3_1b_backbone_config
+from clear.models.vla_config import VLAConfig
 
 ANSWERS = [
     "Keep the lane and hold speed.",
@@ -416,13 +411,13 @@ def test_unknown_preset_fails_before_building(tokenizer):
 def test_pretrained_preset_loads_local_weights_and_saves_only_trainable(tokenizer, tmp_path):
     """The internvl3-1b code path (from_pretrained, local tokenizer, trainable-only checkpoint) on a
     tiny InternVL saved the way the real one is (config.json + safetensors + tokenizer files)."""
-    from clear.models.vla import build_backbone
+    from clear.models.vla_backbone import build_backbone
 
     local = tmp_path / "InternVL3-1B-hf"
     build_backbone(VLAConfig(), tokenizer).save_pretrained(local)
     tokenizer.save_pretrained(local)
     config = VLAConfig(preset="internvl3-1b", pretrained_path=str(local))
-    from clear.models.vla import build_tokenizer
+    from clear.models.vla_backbone import build_tokenizer
 
     local_tokenizer = build_tokenizer(config)
     assert special_token_ids(local_tokenizer) == special_token_ids(tokenizer)

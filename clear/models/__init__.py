@@ -10,14 +10,14 @@ import importlib
 from typing import Any
 
 _LAZY = {
-    "VLAConfig": "clear.models.vla",
+    "VLAConfig": "clear.models.vla_config",
     "VLAOutput": "clear.models.vla",
     "DrivingVLA": "clear.models.vla",
-    "PRESETS": "clear.models.vla",
-    "PretrainedWeightsNotFoundError": "clear.models.vla",
+    "PRESETS": "clear.models.vla_config",
+    "PretrainedWeightsNotFoundError": "clear.models.vla_backbone",
     "build_vla": "clear.models.vla",
-    "build_backbone": "clear.models.vla",
-    "build_tokenizer": "clear.models.vla",
+    "build_backbone": "clear.models.vla_backbone",
+    "build_tokenizer": "clear.models.vla_backbone",
     "configure_trainable": "clear.models.vla",
     "vla_loss": "clear.models.vla",
     "InputSpec": "clear.models.vla_inputs",

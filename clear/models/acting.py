@@ -79,7 +79,7 @@ def resolve_policy_config(config: PolicyConfig, vla_config: Any, source: str) ->
     waypoint steps within the horizon the VLA predicts (phi cannot average beyond its last waypoint).
     """
     if isinstance(vla_config, Mapping):
-        from clear.models.vla import VLAConfig
+        from clear.models.vla_config import VLAConfig
 
         vla_config = VLAConfig.from_dict(vla_config)  # an older checkpoint without the keys gets the defaults
     dt, count = float(vla_config.speed_waypoint_dt), int(vla_config.num_speed_waypoints)

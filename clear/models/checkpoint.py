@@ -24,7 +24,8 @@ import torch
 from clear.atomic import atomic_output
 from clear.config import ConfigError, StageInputError, to_dict
 from clear.models.tokenizer import tokenizer_from_json, tokenizer_to_json
-from clear.models.vla import DrivingVLA, VLAConfig, build_vla
+from clear.models.vla import DrivingVLA, build_vla
+from clear.models.vla_config import VLAConfig
 
 CHECKPOINT_FORMAT = "clear-vla/1"
 _PLAIN = (str, int, float, bool, type(None), torch.Tensor)

@@ -28,7 +28,9 @@ def tiny_random_vla(seed: int = 0, texts: tuple[str, ...] = ("Follow the lane.",
     """(model, tokenizer): the tiny VLA preset with seeded random weights, for runs that need any VLA."""
     import torch
 
-    from clear.models.vla import VLAConfig, build_tokenizer, build_vla
+    from clear.models.vla import build_vla
+    from clear.models.vla_backbone import build_tokenizer
+    from clear.models.vla_config import VLAConfig
 
     torch.manual_seed(seed)
     config = VLAConfig()

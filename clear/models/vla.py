@@ -8,6 +8,7 @@ The backbone is ``InternVLForConditionalGeneration`` (its ``.model`` is ``Intern
 ``lm_head`` is the language path). ``tiny`` builds it from the config fields below with random weights;
 ``internvl3-1b`` loads ``OpenGVLab/InternVL3-1B-hf`` from a local dir / the local HF cache only.
 h_t, the driving feature the RL stage consumes, is the mean of the 2Q action-query outputs (B, hidden).
+The settings are ``vla_config.VLAConfig``, the backbone and tokenizer builders ``vla_backbone.py``.
 The token layout is documented in ``vla_inputs.py``; LoRA and the trainable set in ``lora.py`` and
 ``configure_trainable``; checkpoints in ``checkpoint.py``.
 """
@@ -16,182 +17,20 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from clear.config import ConfigError
 from clear.models.lora import apply_lora, is_lora_parameter
-from clear.models.tokenizer import (
-    IMG_CONTEXT,
-    SpecialTokenIds,
-    load_pretrained_tokenizer,
-    special_token_ids,
-    train_tokenizer,
-)
+from clear.models.tokenizer import SpecialTokenIds, special_token_ids
+from clear.models.vla_backbone import build_backbone
+from clear.models.vla_config import VLAConfig
 from clear.models.vla_inputs import IGNORE_INDEX, InputSpec, VLABatch, preprocess
 
 if TYPE_CHECKING:  # no transformers import at module load
     from transformers import InternVLForConditionalGeneration, PreTrainedConfig
-
-PRESETS = ("tiny", "internvl3-1b")
-DEFAULT_PRETRAINED = "OpenGVLab/InternVL3-1B-hf"
-DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
-# VLAConfig key -> the dataset's LabelConfig key it must equal (``VLAConfig.check_labels``)
-LABEL_KEYS = {
-    "num_path_waypoints": "num_path",
-    "path_waypoint_spacing": "path_spacing",
-    "num_speed_waypoints": "num_speed",
-    "speed_waypoint_dt": "speed_dt",
-}
-
-
-@dataclass
-class VLAConfig:
-    """The VLA's architecture and adaptation settings (stored in every checkpoint)."""
-
-    preset: str = "tiny"  # tiny (random InternVL built from the tiny_* fields) | internvl3-1b (pretrained)
-    # internvl3-1b: local model dir; None -> OpenGVLab/InternVL3-1B-hf in the local HF cache
-    pretrained_path: str | None = None
-    dtype: str = "float32"  # backbone weights: float32 | bfloat16 | float16 (heads, nav MLP, queries stay float32)
-    image_height: int = 64  # camera image height [px] (DriveEnvConfig.image_height)
-    image_width: int = 128  # camera image width [px]; split into num_tiles tiles side by side
-    num_tiles: int = 2  # image tiles per camera image (SimLingo: 2)
-    # What the heads predict: the dataset's label settings (pretrain refuses a dataset labelled otherwise,
-    # ``check_labels``), stored in every checkpoint so RL reads the spacing from the model it acts on.
-    num_path_waypoints: int = 20  # N_p geometric path waypoints (dataset labels.num_path) ...
-    path_waypoint_spacing: float = 1.0  # ... this many metres apart (labels.path_spacing)
-    num_speed_waypoints: int = 12  # N_w temporal speed waypoints (labels.num_speed) ...
-    speed_waypoint_dt: float = 0.25  # ... this many seconds apart (labels.speed_dt)
-    nav_dim: int = 10  # 2 x target points (2 -> 4) + command one-hot (4) + speed (1) + speed limit (1)
-    num_nav_tokens: int = 1  # LLM token slots the nav MLP fills
-    num_query_tokens: int = 1  # tokens per action query (q_p and q_w each); their outputs are flattened into the head
-    max_prompt_tokens: int = 64  # prompt tokens kept (truncated beyond)
-    max_answer_tokens: int = 32  # answer tokens kept (IL language supervision)
-    head_hidden_size: int = 256  # hidden width of psi_p, psi_w and the nav MLP
-    position_scale: float = 50.0  # target points are divided by this before the nav MLP [m]
-    speed_scale: float = 30.0  # speed and speed limit are divided by this before the nav MLP [m/s]
-    lora_r: int = 32  # LoRA rank on the LLM (SimLingo / CLEAR); 0 disables LoRA
-    lora_alpha: int = 64  # LoRA alpha
-    lora_dropout: float = 0.1  # LoRA dropout
-    # "all-linear" (every Linear in the LLM) or leaf names like [q_proj, v_proj]
-    lora_targets: str | list[str] = "all-linear"
-    freeze_vision: bool = True  # keep InternViT frozen (False: train it fully)
-    train_projector: bool = False  # train the pixel-shuffle projector (mlp1) too
-    tiny_vision_image_size: int = 64  # tiny: InternViT input tile size [px]
-    tiny_vision_patch_size: int = 8  # tiny: patch size [px] -> (64 / 8)^2 = 64 patches per tile
-    tiny_vision_hidden_size: int = 64  # tiny: InternViT width
-    tiny_vision_layers: int = 2  # tiny: InternViT depth
-    tiny_vision_heads: int = 4  # tiny: InternViT attention heads
-    tiny_vision_intermediate_size: int = 256  # tiny: InternViT MLP width
-    tiny_downsample_ratio: float = 0.5  # tiny: pixel-shuffle ratio (64 patches -> 16 tokens per tile)
-    tiny_text_hidden_size: int = 128  # tiny: Qwen2 width (= h_t size)
-    tiny_text_layers: int = 2  # tiny: Qwen2 depth
-    tiny_text_heads: int = 4  # tiny: Qwen2 attention heads
-    tiny_text_kv_heads: int = 2  # tiny: Qwen2 key/value heads (GQA)
-    tiny_text_intermediate_size: int = 384  # tiny: Qwen2 MLP width
-    tiny_max_positions: int = 512  # tiny: Qwen2 max sequence length
-
-    def validate(self) -> None:
-        def fail(key: str, message: str) -> None:
-            raise ConfigError(f"config key '{key}': {message}")
-
-        if self.preset not in PRESETS:
-            fail("preset", f"unknown VLA preset {self.preset!r}; choose one of {', '.join(PRESETS)}")
-        if self.dtype not in DTYPES:
-            fail("dtype", f"{self.dtype!r} is not one of {', '.join(DTYPES)}")
-        for key in (
-            "image_height",
-            "image_width",
-            "num_tiles",
-            "num_path_waypoints",
-            "num_speed_waypoints",
-            "num_nav_tokens",
-            "num_query_tokens",
-            "max_prompt_tokens",
-            "max_answer_tokens",
-            "head_hidden_size",
-            "lora_alpha",
-            "tiny_vision_image_size",
-            "tiny_vision_patch_size",
-            "tiny_vision_hidden_size",
-            "tiny_vision_layers",
-            "tiny_vision_heads",
-            "tiny_vision_intermediate_size",
-            "tiny_text_hidden_size",
-            "tiny_text_layers",
-            "tiny_text_heads",
-            "tiny_text_kv_heads",
-            "tiny_text_intermediate_size",
-            "tiny_max_positions",
-        ):
-            if getattr(self, key) < 1:
-                fail(key, f"must be positive, got {getattr(self, key)}")
-        if self.image_width % self.num_tiles:
-            fail("num_tiles", f"image_width {self.image_width} does not split into {self.num_tiles} equal tiles")
-        if self.nav_dim < 8 or (self.nav_dim - 6) % 2:
-            fail("nav_dim", f"{self.nav_dim} is not 2 x (target points) + 4 (command) + 2 (speed, speed limit)")
-        for key in ("path_waypoint_spacing", "speed_waypoint_dt"):
-            if not getattr(self, key) > 0:
-                fail(key, f"must be > 0, got {getattr(self, key)}")
-        if self.position_scale <= 0 or self.speed_scale <= 0:
-            fail("position_scale" if self.position_scale <= 0 else "speed_scale", "must be positive")
-        if self.lora_r < 0:
-            fail("lora_r", f"must be >= 0 (0 disables LoRA), got {self.lora_r}")
-        if not 0.0 <= self.lora_dropout < 1.0:
-            fail("lora_dropout", f"must be in [0, 1), got {self.lora_dropout}")
-        if not self.lora_targets:
-            fail("lora_targets", "empty: use 'all-linear' or a list of Linear layer names")
-        if self.preset == "tiny":
-            patches = self.tiny_vision_image_size / self.tiny_vision_patch_size
-            side = patches * self.tiny_downsample_ratio
-            if patches != int(patches) or side != int(side) or side < 1 or (1 / self.tiny_downsample_ratio) % 1:
-                fail(
-                    "tiny_downsample_ratio",
-                    f"{self.tiny_vision_image_size} px / patch {self.tiny_vision_patch_size} "
-                    f"x {self.tiny_downsample_ratio} is not a whole number of tokens per side",
-                )
-            if self.tiny_vision_hidden_size % self.tiny_vision_heads:
-                fail("tiny_vision_heads", "must divide tiny_vision_hidden_size")
-            if self.tiny_text_hidden_size % self.tiny_text_heads or self.tiny_text_heads % self.tiny_text_kv_heads:
-                fail("tiny_text_heads", "must divide tiny_text_hidden_size and be a multiple of tiny_text_kv_heads")
-
-    def check_labels(self, labels: Mapping[str, Any], source: str) -> None:
-        """The heads predict the waypoints ``labels`` (a dataset manifest's) describe, or a ConfigError.
-
-        Keys are named relative to this config (the stage adds ``model.``).
-        """
-        for key, label_key in LABEL_KEYS.items():
-            if label_key not in labels:
-                raise ConfigError(
-                    f"config key '{key}': the dataset {source} does not record labels.{label_key}; re-run prep"
-                )
-            mine, theirs = getattr(self, key), labels[label_key]
-            if abs(float(mine) - float(theirs)) > 1e-9:
-                raise ConfigError(
-                    f"config key '{key}': {mine} differs from the dataset's labels.{label_key} = "
-                    f"{theirs} ({source}); set {key}={theirs} or re-run prep with "
-                    f"labels.{label_key}={mine}"
-                )
-
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any]) -> VLAConfig:
-        """A validated config from a plain dict (a checkpoint's), failing on unknown keys by name."""
-        from omegaconf import OmegaConf
-        from omegaconf.errors import OmegaConfBaseException
-
-        from clear.config import describe_config_error
-
-        try:
-            config = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(cls), dict(values)))
-        except OmegaConfBaseException as error:
-            raise ConfigError(describe_config_error(error)) from None
-        assert isinstance(config, cls)  # to_object of a structured config is an instance of its dataclass
-        config.validate()
-        return config
 
 
 @dataclass
@@ -202,152 +41,6 @@ class VLAOutput:
     path: torch.Tensor  # (B, N_p, 2) P_hat, ego frame [m], float32
     speed: torch.Tensor  # (B, N_w, 2) W_hat, ego frame [m], float32
     lm_logits: torch.Tensor | None = None  # (B, L, vocab) language-path logits; None with compute_language=False
-
-
-class PretrainedWeightsNotFoundError(FileNotFoundError):
-    """The internvl3-1b preset's weights are not on this machine."""
-
-
-# -- backbone builders ----------------------------------------------------------------------------------------
-def tiny_backbone_config(config: VLAConfig, vocab_size: int, image_token_id: int):
-    """The tiny InternVL architecture: the real one's classes and wiring at toy size."""
-    from transformers import InternVLConfig, InternVLVisionConfig, Qwen2Config
-
-    vision = InternVLVisionConfig(
-        hidden_size=config.tiny_vision_hidden_size,
-        num_hidden_layers=config.tiny_vision_layers,
-        num_attention_heads=config.tiny_vision_heads,
-        intermediate_size=config.tiny_vision_intermediate_size,
-        image_size=config.tiny_vision_image_size,
-        patch_size=config.tiny_vision_patch_size,
-    )
-    text = Qwen2Config(
-        hidden_size=config.tiny_text_hidden_size,
-        num_hidden_layers=config.tiny_text_layers,
-        num_attention_heads=config.tiny_text_heads,
-        num_key_value_heads=config.tiny_text_kv_heads,
-        intermediate_size=config.tiny_text_intermediate_size,
-        vocab_size=vocab_size,
-        max_position_embeddings=config.tiny_max_positions,
-        tie_word_embeddings=True,
-    )
-    side = config.tiny_vision_image_size // config.tiny_vision_patch_size
-    return InternVLConfig(
-        vision_config=vision,
-        text_config=text,
-        image_token_id=image_token_id,
-        downsample_ratio=config.tiny_downsample_ratio,
-        image_seq_length=int(side * config.tiny_downsample_ratio) ** 2,
-        tie_word_embeddings=True,
-    )
-
-
-def internvl3_1b_backbone_config(vocab_size: int = 151674, image_token_id: int = 151667):
-    """InternVL3-1B's architecture (InternViT-300M-448px + Qwen2.5-0.5B), for building on the meta device.
-
-    The real preset loads its config from the weights' folder; this copy documents the dimensions and lets
-    tests check the classes and parameter counts without allocating ~0.94B parameters.
-    """
-    from transformers import InternVLConfig, InternVLVisionConfig, Qwen2Config
-
-    vision = InternVLVisionConfig(
-        hidden_size=1024,
-        num_hidden_layers=24,
-        num_attention_heads=16,
-        intermediate_size=4096,
-        image_size=448,
-        patch_size=14,
-    )
-    text = Qwen2Config(
-        hidden_size=896,
-        num_hidden_layers=24,
-        num_attention_heads=14,
-        num_key_value_heads=2,
-        intermediate_size=4864,
-        vocab_size=vocab_size,
-        max_position_embeddings=32768,
-        rope_parameters={"rope_type": "default", "rope_theta": 1_000_000.0},
-        tie_word_embeddings=False,
-    )
-    return InternVLConfig(
-        vision_config=vision,
-        text_config=text,
-        image_token_id=image_token_id,
-        image_seq_length=256,
-        downsample_ratio=0.5,
-        tie_word_embeddings=False,
-    )
-
-
-def local_pretrained_folder(preset: str, pretrained_path: str | None) -> Path | None:
-    """The folder the base weights are read from, if they are (None: the tiny preset, which has none, or a
-    hub id such as ``OpenGVLab/InternVL3-1B-hf``, found in each machine's Hugging Face cache)."""
-    if preset == "tiny" or pretrained_path is None:
-        return None
-    looks_local = (
-        Path(pretrained_path).expanduser().exists()
-        or pretrained_path.startswith((".", "/", "~"))
-        or pretrained_path.count("/") != 1
-    )
-    return Path(pretrained_path).expanduser() if looks_local else None
-
-
-def _resolve_pretrained(config: VLAConfig) -> str:
-    source = config.pretrained_path or DEFAULT_PRETRAINED
-    how = (
-        f"download it on a machine with hub access (`hf download {DEFAULT_PRETRAINED} --local-dir DIR`), "
-        "copy DIR here and set the VLA config key 'pretrained_path' to DIR"
-    )
-    folder = local_pretrained_folder(config.preset, config.pretrained_path)
-    if folder is not None:
-        has_weights = folder.is_dir() and (any(folder.glob("*.safetensors")) or any(folder.glob("*.bin")))
-        if not (folder.is_dir() and (folder / "config.json").is_file() and has_weights):
-            raise PretrainedWeightsNotFoundError(
-                f"internvl3-1b weights not found at pretrained_path={str(folder)!r} (needs config.json and "
-                f"*.safetensors); {how}"
-            )
-    return source
-
-
-def build_backbone(config: VLAConfig, tokenizer) -> InternVLForConditionalGeneration:
-    """``InternVLForConditionalGeneration``: random tiny, or the pretrained InternVL3-1B (local files only)."""
-    from transformers import InternVLForConditionalGeneration
-
-    ids = special_token_ids(tokenizer)
-    if config.preset == "tiny":
-        backbone = InternVLForConditionalGeneration(tiny_backbone_config(config, len(tokenizer), ids.image_context))
-        return backbone.to(DTYPES[config.dtype])
-    source = _resolve_pretrained(config)
-    try:
-        backbone = InternVLForConditionalGeneration.from_pretrained(
-            source, local_files_only=True, dtype=DTYPES[config.dtype]
-        )
-    except OSError as error:
-        raise PretrainedWeightsNotFoundError(
-            f"cannot load internvl3-1b weights from {source!r} with local_files_only=True ({error}); "
-            "set the VLA config key 'pretrained_path' to a local copy of "
-            f"{DEFAULT_PRETRAINED} (`hf download {DEFAULT_PRETRAINED} --local-dir DIR`)"
-        ) from None
-    if backbone.config.image_token_id != ids.image_context:
-        raise ValueError(
-            f"tokenizer's {IMG_CONTEXT} id {ids.image_context} differs from the model's "
-            f"image_token_id {backbone.config.image_token_id}: tokenizer and weights do not match"
-        )
-    return backbone
-
-
-def build_tokenizer(config: VLAConfig, texts: Sequence[str] = (), vocab_size: int = 512):
-    """tiny: a byte-level BPE trained on ``texts``; internvl3-1b: the pretrained tokenizer (local only)."""
-    config.validate()
-    if config.preset == "tiny":
-        return train_tokenizer(texts, vocab_size)
-    source = _resolve_pretrained(config)
-    try:
-        return load_pretrained_tokenizer(source)
-    except OSError as error:
-        raise PretrainedWeightsNotFoundError(
-            f"cannot load the internvl3-1b tokenizer from {source!r}: {error}"
-        ) from None
 
 
 def mlp(inputs: int, hidden: int, outputs: int) -> nn.Sequential:
