@@ -19,7 +19,8 @@ holds the comparison: ``tables/ablation.md|csv`` (mean ± std over training seed
 ablation_differences.csv`` (arm minus baseline arm, paired bootstrap over routes, 95 % CI) and
 ``plots/ablation.png``.
 
-``reproduce``: issue #10's local reproduction (``clear/eval/reproduction.py``), spending the budget once.
+``reproduce``: issue #10's local reproduction (``clear/eval/reproduction.py``; its record: ``reproduction_report.py``),
+spending the budget once.
 Its runs are the ladder's points in the waypoint action space plus direct control at the top point's
 budget and batch, each with ``ablation.seeds`` training seeds; the ladder arms are the very finetune
 configs ``scaling`` runs (same names too), so either command reuses the other's finetune and evaluate
@@ -50,7 +51,7 @@ from mlflow.exceptions import MlflowException
 from clear.atomic import write_json_atomic, write_text_atomic
 from clear.cluster import connect, shutdown
 from clear.config import ConfigError, parse_stage_command, stage_main, to_dict, validate_section
-from clear.eval import reproduction
+from clear.eval import reproduction, reproduction_report
 from clear.eval.ablation import (
     ABLATION_METRICS,
     ArmRun,
@@ -436,10 +437,10 @@ def report_reproduction(
         training_seeds=list(range(config.ablation.seeds)),
         evaluate={key: to_dict(config.evaluate)[key] for key in ("suites", "route_limit", "seeds", "seed", "protocol")},
         arms={a.name: {"finetune": dict(a.finetune), **a.columns} for a in arms},
-        protocol_checks=reproduction.protocol_checks(config.ablation.seeds, suites),
+        protocol_checks=reproduction_report.protocol_checks(config.ablation.seeds, suites),
     )
-    record = reproduction.reproduction_record(findings, provenance)
-    markdown = reproduction.reproduction_markdown(record)
+    record = reproduction_report.reproduction_record(findings, provenance)
+    markdown = reproduction_report.reproduction_markdown(record)
     files = {
         "reproduction_md": write_text_atomic(folder / "tables" / "reproduction.md", markdown),
         "reproduction_json": write_json_atomic(folder / "tables" / "reproduction.json", record),

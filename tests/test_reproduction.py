@@ -1,4 +1,4 @@
-"""The reproduction's findings and verdicts (clear/eval/reproduction.py) on synthetic episodes: no stage runs.
+"""The reproduction's findings, verdicts and record (clear/eval/reproduction*.py) on synthetic episodes: no stage runs.
 
 Each case is built so one criterion decides it, and the test says which: a finding that holds, one whose
 CI crosses zero, one that cannot be judged (a suite missing), a ladder out of order or out of ratio."""
@@ -11,15 +11,8 @@ import math
 import pytest
 
 from clear.eval.ablation import ArmRun
-from clear.eval.reproduction import (
-    action_space,
-    clear_vs_il,
-    criterion,
-    protocol_checks,
-    reproduction_markdown,
-    reproduction_record,
-    scaling,
-)
+from clear.eval.reproduction import action_space, clear_vs_il, criterion, scaling
+from clear.eval.reproduction_report import protocol_checks, reproduction_markdown, reproduction_record
 from clear.rollout.episode_result import EpisodeResult
 
 SUITES = ("longest6", "bench2drive")
