@@ -13,7 +13,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from clear.cluster.resource_fit import ClusterFileError, check_stages, load_cluster, pipeline_demands
+from clear.cluster.cluster_files import ClusterFileError, load_cluster
+from clear.cluster.resource_fit import check_stages, pipeline_demands
 from clear.config import ConfigError, load_config
 from pipelines.full import DEFAULT_CONFIG, FullConfig
 

@@ -20,16 +20,12 @@ import pytest
 import ray
 import yaml
 
+from clear.cluster.cluster_files import Cluster, ClusterFileError, NodeType, launcher_cluster, load_cluster
 from clear.cluster.resource_fit import (
-    Cluster,
-    ClusterFileError,
     Demand,
-    NodeType,
     check_fit,
     check_stages,
     finetune_demands,
-    launcher_cluster,
-    load_cluster,
     pipeline_demands,
     prep_demands,
     pretrain_demands,
@@ -226,7 +222,7 @@ def test_kuberay_resources_string_is_read_as_the_operator_reads_it():
     group = manifest["spec"]["workerGroupSpecs"][1]
     group["rayStartParams"]["resources"] = '"{\\"learner\\": 8}"'  # KubeRay samples' shell-escaped form
     del group["rayStartParams"]["num-gpus"]  # the operator then takes nvidia.com/gpu from the limits
-    from clear.cluster.resource_fit import kuberay_cluster
+    from clear.cluster.cluster_files import kuberay_cluster
 
     assert kuberay_cluster(manifest).workers[1].resources == {"CPU": 180, "GPU": 8, "learner": 8}
 
