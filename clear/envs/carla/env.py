@@ -27,9 +27,7 @@ next red or amber light's stop line and the next stop sign not yet stopped at.
 
 Not verified here (no CARLA server on the development machine): everything that talks to a server. The
 tests drive this env against a fake ``carla`` module that implements the calls it makes.
-
-400+ lines because reset, step and the sensors of one env share its episode state (the queries that only
-read the world are ``world_view.CarlaWorldView``'s).
+The queries that only read the world are ``world_view.CarlaWorldView``'s, the spawning ``spawning``'s.
 """
 
 from __future__ import annotations
@@ -57,6 +55,7 @@ from clear.envs.carla.red_lights import RedLightCriterion
 from clear.envs.carla.route_plan import DenseRoute, RoutePlanner, global_route_planner
 from clear.envs.carla.route_xml import CarlaRoute, load_routes, route_by_id, weather_at
 from clear.envs.carla.server_slots import ServerSlot, claim_server_slot
+from clear.envs.carla.spawning import spawn_ego, spawn_sensors, spawn_traffic
 from clear.envs.carla.stop_signs import StopSignCriterion
 from clear.envs.carla.transforms import eta_to_pedals, steer_angle_to_carla, world_to_ego
 from clear.envs.carla.world_view import CarlaWorldView
@@ -144,9 +143,13 @@ class CarlaDriveEnv(CarlaWorldView, gym.Env):
         world.set_weather(self.carla.WeatherParameters(**weather_at(route.weathers, 0.0)))
         self.map = world.get_map()
         self.dense = DenseRoute.from_waypoints(self._plan(self.map, route.waypoints, self.backend.route_resolution))
-        self.ego = self._spawn_ego(world)
-        self._spawn_sensors(world)
-        self._spawn_traffic(world)
+        self.ego = spawn_ego(self.carla, world, self.backend.ego_blueprint, self.dense, self.route)
+        self._actors.append(self.ego)
+        size, backend = (self.config.image_width, self.config.image_height), self.backend
+        sensors = spawn_sensors(self.carla, world, self.ego, size, backend.camera_fov, backend.camera_position)
+        self._sensors, self._images, self._collisions, self._invasions = sensors
+        start, rng = self.dense.points[0], self.np_random
+        spawn_traffic(world, self.map, self.connection, backend.background_vehicles, start, rng, self._actors)
         self.red_lights = RedLightCriterion(world, self.map, self.carla.TrafficLightState.Red)
         self.stop_signs = StopSignCriterion(world, self.map)
         self.max_steer_deg = float(self.ego.get_physics_control().wheels[0].max_steer_angle)
@@ -177,58 +180,6 @@ class CarlaDriveEnv(CarlaWorldView, gym.Env):
         if name.split("/")[-1] != town:
             world = self.connection.load_world(town)
         return world
-
-    def _spawn_ego(self, world: Any) -> Any:
-        carla = self.carla
-        blueprint = world.get_blueprint_library().find(self.backend.ego_blueprint)
-        blueprint.set_attribute("role_name", "hero")
-        start, ahead = self.dense.points[0], self.dense.points[min(1, len(self.dense.points) - 1)]
-        yaw = math.degrees(math.atan2(ahead[1] - start[1], ahead[0] - start[0]))
-        z = float(self.route.waypoints[0][2]) + 0.5 if self.route is not None else 0.5
-        transform = carla.Transform(carla.Location(x=float(start[0]), y=float(start[1]), z=z), carla.Rotation(yaw=yaw))
-        ego = world.spawn_actor(blueprint, transform)
-        self._actors.append(ego)
-        return ego
-
-    def _spawn_sensors(self, world: Any) -> None:
-        carla, cfg = self.carla, self.config
-        library = world.get_blueprint_library()
-        camera_bp = library.find("sensor.camera.rgb")
-        camera_bp.set_attribute("image_size_x", str(cfg.image_width))
-        camera_bp.set_attribute("image_size_y", str(cfg.image_height))
-        camera_bp.set_attribute("fov", str(self.backend.camera_fov))
-        x, y, z = self.backend.camera_position
-        mount = carla.Transform(carla.Location(x=x, y=y, z=z), carla.Rotation())
-        self._images: queue.Queue = queue.Queue()
-        self._collisions: list[Any] = []
-        self._invasions: list[Any] = []
-        camera = world.spawn_actor(camera_bp, mount, attach_to=self.ego)
-        camera.listen(self._images.put)
-        collision = world.spawn_actor(library.find("sensor.other.collision"), carla.Transform(), attach_to=self.ego)
-        collision.listen(self._collisions.append)
-        invasion = world.spawn_actor(library.find("sensor.other.lane_invasion"), carla.Transform(), attach_to=self.ego)
-        invasion.listen(self._invasions.append)
-        self._sensors = [camera, collision, invasion]
-
-    def _spawn_traffic(self, world: Any) -> None:
-        count = self.backend.background_vehicles
-        if count == 0:
-            return
-        manager = self.connection.client.get_trafficmanager(self.connection.config.traffic_manager_port)
-        manager.set_synchronous_mode(True)
-        manager.set_random_device_seed(int(self.np_random.integers(0, 2**31 - 1)))
-        blueprints = [b for b in world.get_blueprint_library().filter("vehicle.*")]
-        spawn_points = list(self.map.get_spawn_points())
-        start = self.dense.points[0]
-        spawn_points = [p for p in spawn_points if math.hypot(p.location.x - start[0], p.location.y - start[1]) > 10.0]
-        order = self.np_random.permutation(len(spawn_points))
-        for i in order[:count]:
-            blueprint = blueprints[int(self.np_random.integers(0, len(blueprints)))]
-            blueprint.set_attribute("role_name", "background")
-            vehicle = world.try_spawn_actor(blueprint, spawn_points[int(i)])
-            if vehicle is not None:
-                vehicle.set_autopilot(True, self.connection.config.traffic_manager_port)
-                self._actors.append(vehicle)
 
     # -- stepping ---------------------------------------------------------------------------------------
     def step(self, action: Any):
