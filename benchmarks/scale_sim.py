@@ -29,6 +29,9 @@ process shares it), not the collection's. Prints ONE JSON object, one entry per 
     .venv/bin/python benchmarks/scale_sim.py [--actors 32] [--envs-per-actor 2] [--obs paper]
         [--latency carla:300] [--learners 8] [--steps 64] [--rollouts 2] [--modes sync completion]
         [--ready-envs 1] [--ready-wait-ms 0] [--quick]
+
+The simulated world is ``_scale_sim_env``, each learner's loop ``_scale_sim_loop``; here: the measurement
+of one setup, its report and the command line.
 """
 
 from __future__ import annotations
@@ -40,253 +43,16 @@ bench_environment()
 import argparse  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
 
-import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import ray  # noqa: E402
-from gymnasium import spaces  # noqa: E402
+from _scale_sim_env import OBS_SHAPES, Latency  # noqa: E402
+from _scale_sim_loop import drive, learner_loop  # noqa: E402
 
-from clear.benchmarking import busy_share, emit, json_stdout, machine_cpu, machine_info, progress  # noqa: E402
+from clear.benchmarking import emit, json_stdout, machine_info, progress  # noqa: E402
 
 NAME = "scale_sim"
-OBS_SHAPES = {"tiny": (64, 128, 3), "paper": (2, 448, 448, 3)}
-FEATURES = 9  # 8 image-slice means + speed
-STALL_PROB, STALL_S, LOG_SIGMA = 0.01, 2.0, 0.3
-
-
-class Latency:
-    """A step-latency profile: ``constant:MS`` or ``carla[:MEAN_MS]`` (heavy-tailed, see module docstring)."""
-
-    def __init__(self, spec: str):
-        kind, _, value = spec.partition(":")
-        if kind not in ("constant", "carla"):
-            raise ValueError(f"--latency must be constant:MS or carla[:MEAN_MS], got {spec!r}")
-        self.spec, self.kind = spec, kind
-        self.mean_s = float(value or 300.0) / 1000
-        if kind == "carla":
-            base_mean = (self.mean_s - STALL_PROB * STALL_S) / (1 - STALL_PROB)
-            if base_mean <= 0:
-                raise ValueError(f"--latency {spec}: the mean must exceed {STALL_PROB * STALL_S * 1000:.0f} ms")
-            self.log_mu = np.log(base_mean) - LOG_SIGMA**2 / 2  # a log-normal with mean base_mean
-
-    def sample(self, rng: np.random.Generator) -> float:
-        if self.kind == "constant":
-            return self.mean_s
-        if rng.random() < STALL_PROB:
-            return STALL_S
-        return float(rng.lognormal(self.log_mu, LOG_SIGMA))
-
-    def describe(self) -> dict:
-        out: dict[str, Any] = {"spec": self.spec, "kind": self.kind, "mean_ms": 1000 * self.mean_s}
-        if self.kind == "carla":
-            out.update(stall_probability=STALL_PROB, stall_ms=1000 * STALL_S, lognormal_sigma=LOG_SIGMA)
-        return out
-
-
-class LatencyEnv(gym.Env):
-    """A simulator stand-in: each step sleeps a sampled latency and renders a fresh uint8 camera image."""
-
-    def __init__(self, index: int, shape: Sequence[int], latency: Latency):
-        self.shape, self.latency = tuple(shape), latency
-        self.rng = np.random.default_rng(index)
-        self.observation_space = spaces.Dict(
-            {
-                "image": spaces.Box(0, 255, self.shape, dtype=np.uint8),
-                "speed": spaces.Box(0.0, 40.0, (1,), dtype=np.float32),
-            }
-        )
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        self._t, self._length = 0, 0
-
-    def _obs(self) -> dict:
-        # A new array per step, as a renderer returns; the value changes so nothing can be cached.
-        return {
-            "image": np.full(self.shape, self._t % 256, dtype=np.uint8),
-            "speed": np.array([self._t / 10.0], dtype=np.float32),
-        }
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        time.sleep(self.latency.sample(self.rng))
-        self._t, self._length = 0, int(self.rng.integers(20, 61))
-        return self._obs(), {}
-
-    def step(self, action):
-        time.sleep(self.latency.sample(self.rng))
-        self._t += 1
-        ended = self._t >= self._length
-        terminated = ended and self._length % 2 == 0  # half the episodes terminate, half are truncated
-        return self._obs(), float(-np.square(action).sum()), terminated, ended and not terminated, {}
-
-
-class LatencyEnvFactory:
-    def __init__(self, shape: Sequence[int], latency_spec: str):
-        self.shape, self.latency_spec = tuple(shape), latency_spec
-
-    def __call__(self, index: int) -> gym.Env:
-        return LatencyEnv(index, self.shape, Latency(self.latency_spec))
-
-
-class ImageStatsPolicy:
-    """``RolloutPolicy`` on camera observations: reads every image byte (8 slice means) + speed."""
-
-    def __init__(self, agent):
-        self.agent = agent
-
-    def encode(self, observations: Sequence[dict]):
-        import torch
-
-        rows = []
-        for obs in observations:
-            flat = np.asarray(obs["image"]).reshape(8, -1)
-            rows.append(np.append(flat.sum(axis=1, dtype=np.uint64) / (255.0 * flat.shape[1]), obs["speed"][0]))
-        return torch.as_tensor(np.stack(rows), dtype=torch.float32)
-
-    def act(self, features):
-        action, logprob, _, value = self.agent.get_action_and_value(features)
-        return action, logprob, value
-
-    def value(self, features):
-        return self.agent.get_value(features)
-
-    def env_actions(self, features, actions) -> list[np.ndarray]:
-        return list(np.clip(actions.detach().cpu().numpy(), -1.0, 1.0).astype(np.float32))
-
-
-def _busy(before: list[dict], after: list[dict]) -> list[tuple[float, float, float]]:
-    """(steps, env seconds, resets) of each actor over a window, from ``pool.timing()``."""
-    return [
-        (a["steps"] - b["steps"], a["env_seconds"] - b["env_seconds"], a["resets"] - b["resets"])
-        for b, a in zip(before, after, strict=True)
-    ]
-
-
-def learner_loop(config: dict) -> None:
-    """One Ray Train worker: ``drive`` with DDP, rank 0 hands the summary over in a file."""
-    import ray.train
-    import ray.train.torch
-    import torch.distributed as dist
-
-    context = ray.train.get_context()
-    rank, world = context.get_world_rank(), context.get_world_size()
-    wrap = (lambda agent: ray.train.torch.prepare_model(agent, move_to_device=False)) if world > 1 else None
-    summary = drive(config, rank, world, wrap, dist.all_reduce if world > 1 else None)
-    if rank == 0:  # Ray Train V2 keeps metrics only next to checkpoints: hand them over in a file
-        Path(config["result_path"]).write_text(json.dumps(summary))
-    ray.train.report(summary)
-
-
-def drive(config: dict, rank: int, world: int, wrap=None, all_reduce=None) -> dict:
-    """This learner's share: its pool slice, a warm-up rollout, then ``rollouts`` x (rollout + PPO update)."""
-    import torch
-    import torch.distributed as dist
-
-    from clear.rl import MLPActorCritic, PPOConfig, ppo_update
-    from clear.rl.collector import RolloutSampler
-    from clear.rl.ppo import all_reduce_mean
-    from clear.rollout import SimPoolConfig, SimulatorPool
-    from clear.rollout.stepper import CollectionConfig
-
-    torch.manual_seed(rank)
-    actors = config["actors"] // world
-    per_actor = config["envs_per_actor"]
-    pool = SimulatorPool(
-        SimPoolConfig(
-            num_actors=actors,
-            envs_per_actor=per_actor,
-            groups_per_actor=per_actor,  # one call per env; an actor's calls run concurrently (parallel_envs)
-            parallel_envs=per_actor > 1,
-            num_cpus_per_actor=0,
-            step_timeout_s=120,
-            restart_timeout_s=300,
-        ),
-        LatencyEnvFactory(config["shape"], config["latency"]),
-    )
-    agent = MLPActorCritic(FEATURES, 2)
-    ddp_agent = wrap(agent) if wrap is not None else agent
-    optimizer = torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5)
-    sampler = RolloutSampler(
-        pool,
-        ImageStatsPolicy(agent),
-        config["steps"],
-        rollout_groups=2,
-        collection=CollectionConfig(
-            config["mode"], ready_envs=config["ready_envs"], ready_wait_s=config["ready_wait_s"]
-        ),
-    )
-    batch = config["steps"] * config["actors"] * per_actor
-    ppo = PPOConfig(total_batch=batch, minibatch=batch // 4)
-    try:
-        sampler.reset(seed=rank)
-        sampler.collect()  # warm-up: first calls into fresh actor processes
-        totals = np.zeros(7)
-        busy_in_rollouts = 0.0  # simulator seconds inside env.step/reset during the measured rollouts
-        timing_before = pool.timing()
-        began, cpu_before = time.perf_counter(), machine_cpu()
-        for _ in range(config["rollouts"]):
-            window = pool.timing()
-            rollout = sampler.collect()
-            busy_in_rollouts += sum(env_s for _, env_s, _ in _busy(window, pool.timing()))
-            t0 = time.perf_counter()
-            ppo_update(
-                ddp_agent,
-                optimizer,
-                rollout.batch,
-                ppo,
-                world_size=world,
-                allow_partial=True,
-                reduce_mean=all_reduce_mean if world > 1 else None,
-            )
-            totals[:7] += [
-                rollout.env_steps,
-                rollout.seconds,
-                rollout.wait_seconds,
-                rollout.act_seconds,
-                rollout.encode_seconds,
-                time.perf_counter() - t0,
-                len(rollout.episodes),
-            ]
-        loop = time.perf_counter() - began
-        cpu_busy = busy_share(cpu_before, machine_cpu())  # the whole machine: every learner, actor and Ray
-        actor_windows = _busy(timing_before, pool.timing())
-        # An actor's env seconds sum over its envs, which step concurrently: its rate is envs x steps / env_s.
-        ideal = sum(per_actor * steps / env_s for steps, env_s, _ in actor_windows if env_s > 0)
-        busy = [sum(x[i] for x in actor_windows) for i in range(3)]
-        simulators = actors * per_actor
-        # Share of simulator time busy: inside the measured rollouts, and over the whole loop (update included).
-        utilization = [busy_in_rollouts / (simulators * totals[1]), busy[1] / (simulators * loop)]
-        stats = torch.tensor([*totals, loop, ideal, *busy, *utilization], dtype=torch.float64)
-        maxima = stats.clone()
-        if all_reduce is not None:
-            all_reduce(stats)  # sums
-            all_reduce(maxima, op=dist.ReduceOp.MAX)
-        steps, rollout_s_sum, wait_s, act_s, encode_s, update_s, episodes, _, ideal, _, env_s, resets, *_ = (
-            stats.tolist()
-        )
-        util_rollout, util_loop = (stats[12:14] / world).tolist()  # means over learners
-        summary = {
-            "env_steps": steps,
-            "rollout_seconds_max": maxima[1].item() / config["rollouts"],
-            "loop_seconds_max": maxima[7].item(),
-            "wait_share": wait_s / rollout_s_sum,
-            "act_share": act_s / rollout_s_sum,
-            "encode_share": encode_s / rollout_s_sum,
-            "update_seconds_mean": update_s / world / config["rollouts"],
-            "episodes_ended": episodes,
-            "resets": resets,
-            "ideal_steps_per_s": ideal,
-            "mean_env_ms_per_step": 1000 * env_s / steps,
-            "actors_per_learner": float(actors),
-            "sim_utilization_rollout": util_rollout,
-            "sim_utilization_incl_update": util_loop,
-            "machine_cpu_busy": cpu_busy,
-        }
-        return summary
-    finally:
-        pool.close()
 
 
 def measure(actors: int, obs: str, mode: str, args: argparse.Namespace) -> dict:

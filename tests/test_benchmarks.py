@@ -62,39 +62,40 @@ def test_ideal_rate_is_cores_over_the_core_seconds_of_one_sample():
 
 
 def test_rl_throughput_raw_baseline_replays_the_policy_on_the_same_episodes(tmp_path):
+    import _rl_replay
     import rl_throughput
 
     from clear.models.synthetic import save_tiny_random_vla
 
     checkpoint = save_tiny_random_vla(tmp_path / "vla.pt")
-    config = rl_throughput.stage_config(checkpoint, 1, 192, tmp_path, rl_throughput.QUICK_PPO)
-    policy, agent = rl_throughput.build_policy(config)
-    trace = rl_throughput.record_trace(config, policy, 48)
+    config = _rl_replay.stage_config(checkpoint, 1, 192, tmp_path, rl_throughput.QUICK_PPO)
+    policy, agent = _rl_replay.build_policy(config)
+    trace = _rl_replay.record_trace(config, policy, 48)
     envs = config.simulators.num_actors * config.simulators.envs_per_actor
     assert trace["commands"].shape == (envs, 48, 5) and len(trace["batch"]) == envs * 48
-    raw = rl_throughput.replay(config, trace)
+    raw = _rl_replay.replay(config, trace)
     # The same envs, seeds and actions: the same number of steps and the same resets as the trace.
     assert raw["steps"] == envs * 48 and raw["resets"] == trace["resets"]
     assert raw["steps_per_s"] > 0 and raw["env_core_s_per_step"] > 0
-    vla = rl_throughput.vla_core_s_per_sample(policy, trace["observations"], envs // config.rollout_groups, 0.1)
-    ppo, _ = rl_throughput.ppo_core_s_per_sample(agent, trace["batch"], config.ppo, 1)
+    vla = _rl_replay.vla_core_s_per_sample(policy, trace["observations"], envs // config.rollout_groups, 0.1)
+    ppo, _ = _rl_replay.ppo_core_s_per_sample(agent, trace["batch"], config.ppo, 1)
     assert vla > 0 and ppo > 0
     assert ideal_rate(2, raw["env_core_s_per_step"], vla, ppo) < 2 / raw["env_core_s_per_step"]
 
 
 def test_scale_sim_carla_profile_has_the_stated_mean_and_tail():
-    import scale_sim
+    import _scale_sim_env as scale_sim_env
 
     rng = np.random.default_rng(0)
-    latency = scale_sim.Latency("carla:300")
+    latency = scale_sim_env.Latency("carla:300")
     samples = np.array([latency.sample(rng) for _ in range(20000)])
     assert samples.mean() == pytest.approx(0.300, rel=0.05)
-    assert np.mean(samples == scale_sim.STALL_S) == pytest.approx(0.01, abs=0.003)
-    assert scale_sim.Latency("constant:50").sample(rng) == 0.05
+    assert np.mean(samples == scale_sim_env.STALL_S) == pytest.approx(0.01, abs=0.003)
+    assert scale_sim_env.Latency("constant:50").sample(rng) == 0.05
     with pytest.raises(ValueError):
-        scale_sim.Latency("gauss:3")
+        scale_sim_env.Latency("gauss:3")
 
-    env = scale_sim.LatencyEnv(0, scale_sim.OBS_SHAPES["paper"], scale_sim.Latency("constant:0"))
+    env = scale_sim_env.LatencyEnv(0, scale_sim_env.OBS_SHAPES["paper"], scale_sim_env.Latency("constant:0"))
     obs, _ = env.reset(seed=0)
     assert obs["image"].dtype == np.uint8 and obs["image"].nbytes == 2 * 448 * 448 * 3
     ended = 0
