@@ -58,23 +58,13 @@ class LocalSimulatorPool(SimulatorPoolBase):
 
     # --- stepping ----------------------------------------------------------------------------------
 
-    def reset(self, seed: int | None = None, return_info: bool = False) -> list[Any] | tuple[list[Any], list[dict]]:
-        """Reset all envs (env g gets ``derive_seed(seed, g)``); every env starts a new episode."""
-        roots = self._start_reset(seed)
+    def _reset_all(self, roots: list[int | None]) -> tuple[list[Any], list[dict]]:
         replies = [item for a, host in enumerate(self._hosts) for item in host.reset(self._actor_slice(roots, a))]
-        self._book.reset(range(self.num_envs), roots)
-        obs, infos = [o for o, _ in replies], [info for _, info in replies]
-        return (obs, infos) if return_info else obs
+        return [o for o, _ in replies], [info for _, info in replies]
 
-    def reset_envs(
-        self,
-        env_indices: Sequence[int],
-        seeds: Sequence[int | None],
-        options: Sequence[dict | None] | None = None,
-        with_expert: bool = False,
+    def _reset_some(
+        self, envs: list[int], seeds: list[int | None], options: list[dict | None] | None, with_expert: bool
     ) -> tuple[list[Any], list[dict]]:
-        """Reset just the envs ``env_indices`` (see ``SimulatorPool.reset_envs``)."""
-        envs, seeds, options = self._start_reset_envs(env_indices, seeds, options)
         results: list[tuple[Any, dict]] = []
         for i, g in enumerate(envs):  # one env per call keeps the rows in the caller's order
             a = self.actor_of(g)

@@ -28,6 +28,40 @@ class SimulatorPoolBase(PoolLayout):
         """Groups with a step submitted and not yet collected."""
         return sorted(self._pending)
 
+    def reset(self, seed: int | None = None, return_info: bool = False) -> list[Any] | tuple[list[Any], list[dict]]:
+        """Reset all envs (env g gets ``derive_seed(seed, g)``); every env starts a new episode."""
+        roots = self._start_reset(seed)
+        obs, infos = self._reset_all(roots)
+        self._book.reset(range(self.num_envs), roots)
+        return (obs, infos) if return_info else obs
+
+    def reset_envs(
+        self,
+        env_indices: Sequence[int],
+        seeds: Sequence[int | None],
+        options: Sequence[dict | None] | None = None,
+        with_expert: bool = False,
+    ) -> tuple[list[Any], list[dict]]:
+        """Reset just the envs ``env_indices`` (global) with ``seeds`` and ``options`` (one each, or None).
+
+        Synchronous; each env starts a new episode (new episode id, ``seeds[i]`` roots its later autoreset
+        seeds). ``options[i]`` (e.g. ``{"route_id": 7}``) goes to the env's reset. With ``with_expert``
+        each info carries ``expert_action`` for the reset observation. An env whose group has a step in
+        flight cannot be reset (collect it first).
+        """
+        envs, checked_seeds, checked_options = self._start_reset_envs(env_indices, seeds, options)
+        return self._reset_some(envs, checked_seeds, checked_options, with_expert)
+
+    def _reset_all(self, roots: list[int | None]) -> tuple[list[Any], list[dict]]:
+        """Reset every env with its seed in ``roots``; (observations, infos) in env order."""
+        raise NotImplementedError
+
+    def _reset_some(
+        self, envs: list[int], seeds: list[int | None], options: list[dict | None] | None, with_expert: bool
+    ) -> tuple[list[Any], list[dict]]:
+        """Reset the checked ``envs`` and start their episodes in the book; (observations, infos) in order."""
+        raise NotImplementedError
+
     def close(self) -> None:
         """Release every env (see ``_release``). Safe to call twice."""
         if self._closed:

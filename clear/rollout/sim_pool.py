@@ -120,9 +120,7 @@ class SimulatorPool(ActorRecovery):
 
     # --- stepping ----------------------------------------------------------------------------------
 
-    def reset(self, seed: int | None = None, return_info: bool = False) -> list[Any] | tuple[list[Any], list[dict]]:
-        """Reset all envs (env g gets ``derive_seed(seed, g)``); every env starts a new episode."""
-        roots = self._start_reset(seed)
+    def _reset_all(self, roots: list[int | None]) -> tuple[list[Any], list[dict]]:
         refs = [actor.reset.remote(self._actor_slice(roots, a)) for a, actor in enumerate(self._actors)]
         obs: list[Any] = []
         infos: list[dict] = []
@@ -136,25 +134,13 @@ class SimulatorPool(ActorRecovery):
                 obs.append(env_obs)
                 infos.append(info)
         self._lost_idle.clear()  # every episode starts afresh, lost or not
-        self._book.reset(range(self.num_envs), roots)
-        return (obs, infos) if return_info else obs
+        return obs, infos
 
-    def reset_envs(
-        self,
-        env_indices: Sequence[int],
-        seeds: Sequence[int | None],
-        options: Sequence[dict | None] | None = None,
-        with_expert: bool = False,
+    def _reset_some(
+        self, envs: list[int], seeds: list[int | None], options: list[dict | None] | None, with_expert: bool
     ) -> tuple[list[Any], list[dict]]:
-        """Reset just the envs ``env_indices`` (global) with ``seeds`` and ``options`` (one each, or None).
-
-        Synchronous, one call per actor; each env starts a new episode (new episode id, ``seeds[i]`` roots
-        its later autoreset seeds). ``options[i]`` (e.g. ``{"route_id": 7}``) goes to the env's reset. With
-        ``with_expert`` each info carries ``expert_action`` for the reset observation. An env whose group
-        has a step in flight cannot be reset (collect it first). An actor found dead or restarted here is
-        recovered (its other envs reported lost as in ``collect``) and the reset is done on the new process.
-        """
-        envs, seeds, options = self._start_reset_envs(env_indices, seeds, options)
+        """One call per actor. An actor found dead or restarted here is recovered (its other envs reported
+        lost as in ``collect``) and the reset is done on the new process."""
         positions: dict[int, list[int]] = {}  # actor -> positions in envs, one call each
         for i, g in enumerate(envs):
             positions.setdefault(self.actor_of(g), []).append(i)
