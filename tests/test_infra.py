@@ -20,16 +20,12 @@ import pytest
 import ray
 import yaml
 
+from clear.cluster.cluster_files import Cluster, ClusterFileError, NodeType, launcher_cluster, load_cluster
 from clear.cluster.resource_fit import (
-    Cluster,
-    ClusterFileError,
     Demand,
-    NodeType,
     check_fit,
     check_stages,
     finetune_demands,
-    launcher_cluster,
-    load_cluster,
     pipeline_demands,
     prep_demands,
     pretrain_demands,
@@ -144,7 +140,7 @@ def test_the_carla_launcher_is_the_base_cluster_plus_carla_on_the_simulator_node
 def test_the_carla_launchers_servers_are_the_ones_the_env_and_the_fit_check_expect(tmp_path, capsys):
     """The supervisor's command line parses (as the CLI parses it) into one server per env slot: as many
     as a node's GPUs x 2, on the ports CarlaDriveEnv connects to; the paper pipeline on CARLA then fits."""
-    from clear.cluster.carla_servers import _build_parser, load_cli_config, main
+    from clear.cluster.carla_servers.cli import _build_parser, load_cli_config, main
     from clear.envs.carla.config import CarlaBackendConfig
 
     simulators = _yaml(LAUNCHER_CARLA)["available_node_types"]["simulator_v100"]
@@ -226,7 +222,7 @@ def test_kuberay_resources_string_is_read_as_the_operator_reads_it():
     group = manifest["spec"]["workerGroupSpecs"][1]
     group["rayStartParams"]["resources"] = '"{\\"learner\\": 8}"'  # KubeRay samples' shell-escaped form
     del group["rayStartParams"]["num-gpus"]  # the operator then takes nvidia.com/gpu from the limits
-    from clear.cluster.resource_fit import kuberay_cluster
+    from clear.cluster.cluster_files import kuberay_cluster
 
     assert kuberay_cluster(manifest).workers[1].resources == {"CPU": 180, "GPU": 8, "learner": 8}
 
@@ -258,7 +254,7 @@ def test_full_paper_config_is_the_paper_stage_configs(job_config):
 
 
 def test_paper_configs_feed_the_vla_the_papers_two_448_tiles(job_config):
-    from clear.models.vla import internvl3_1b_backbone_config
+    from clear.models.vla_backbone import internvl3_1b_backbone_config
 
     tile = internvl3_1b_backbone_config().vision_config.image_size  # InternViT-300M-448px
     tile = tile[0] if isinstance(tile, (list, tuple)) else tile
