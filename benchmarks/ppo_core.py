@@ -293,7 +293,8 @@ def lockstep(env_id: str, setting: Setting, seed: int = 0) -> dict:
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
 
-    from clear.rl import Batch, MLPActorCritic, ppo_update
+    from clear.models.actor_critic import MLPActorCritic
+    from clear.rl import Batch, ppo_update
 
     config = dataclasses.replace(
         setting.config, minibatch=setting.config.total_batch, clip_value_loss=False, vf_coef=2 * setting.config.vf_coef

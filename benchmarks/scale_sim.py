@@ -184,7 +184,8 @@ def drive(config: dict, rank: int, world: int, wrap=None, all_reduce=None) -> di
     import torch
     import torch.distributed as dist
 
-    from clear.rl import MLPActorCritic, PPOConfig, ppo_update
+    from clear.models.actor_critic import MLPActorCritic
+    from clear.rl import PPOConfig, ppo_update
     from clear.rl.collector import RolloutSampler
     from clear.rl.ppo import all_reduce_mean
     from clear.rollout import SimPoolConfig, SimulatorPool

@@ -16,12 +16,12 @@ from clear.models.acting import (
     build_actor_critic,
     resolve_policy_config,
 )
+from clear.models.actor_critic import MLPActorCritic
 from clear.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from clear.models.policies import BASE_PLAN, FEATURES, base_speed
 from clear.models.policy_checkpoint import DRIVING_SETTINGS, load_policy_checkpoint, save_policy_checkpoint
 from clear.models.synthetic import save_tiny_random_vla, tiny_random_vla
 from clear.models.vla import VLAConfig
-from clear.rl import MLPActorCritic
 
 
 @pytest.fixture(scope="module")

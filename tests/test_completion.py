@@ -16,7 +16,7 @@ from test_rollout import KillingPolicy  # pytest puts tests/ on sys.path (no __i
 
 from clear.config import ConfigError
 from clear.models.acting import VectorPolicy
-from clear.rl import MLPActorCritic
+from clear.models.actor_critic import MLPActorCritic
 from clear.rl.collector import RolloutSampler
 from clear.rollout import SimPoolConfig, SimulatorPool, derive_seed
 from clear.rollout.stepper import CollectionConfig

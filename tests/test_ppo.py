@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from clear.config import ConfigError
+from clear.models.actor_critic import MLPActorCritic
 from clear.rl import (
     Batch,
-    MLPActorCritic,
     PPOConfig,
     RolloutBuffer,
     approx_kl,

@@ -16,7 +16,8 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 from torch.nn.parallel import DistributedDataParallel
 
-from clear.rl import Batch, MLPActorCritic, PPOConfig, ppo_update
+from clear.models.actor_critic import MLPActorCritic
+from clear.rl import Batch, PPOConfig, ppo_update
 from clear.rl.ppo import all_reduce_mean
 
 OBS_DIM, ACT_DIM = 3, 2

@@ -13,7 +13,8 @@ import torch
 from gymnasium import spaces
 
 from clear.models.acting import VectorPolicy
-from clear.rl import MLPActorCritic, PPOConfig, RolloutBuffer, ppo_update
+from clear.models.actor_critic import MLPActorCritic
+from clear.rl import PPOConfig, RolloutBuffer, ppo_update
 from clear.rl.buffer import Batch
 from clear.rl.collector import RolloutSampler
 from clear.rollout import SimPoolConfig, SimulatorPool, derive_seed

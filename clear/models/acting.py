@@ -32,8 +32,8 @@ from clear.models.policies import (
 )
 
 if TYPE_CHECKING:  # no transformers import at module load
+    from clear.models.actor_critic import MLPActorCritic
     from clear.models.vla import DrivingVLA
-    from clear.rl.ppo import MLPActorCritic
 
 ACTION_SPACES = ("waypoint", "control")
 # What ``build_actor_critic`` makes: the residual waypoint policy or the direct-control ablation

@@ -1,26 +1,24 @@
-"""PPO for CLEAR: GAE, rollout storage, the CleanRL-style update, a serial gymnasium trainer. No Ray here."""
+"""PPO for CLEAR: GAE, rollout storage, the CleanRL-style update, the collector, the finetune learner, a serial
+gymnasium trainer. The actor-critics they train are models (``clear.models``)."""
 
 from clear.rl.buffer import Batch, RolloutBuffer, map_obs
 from clear.rl.gae import compute_gae, successor_values
+from clear.rl.gym_trainer import TrainHistory, train_gym
 from clear.rl.ppo import (
     ActorCritic,
-    MLPActorCritic,
     PPOConfig,
-    TrainHistory,
     approx_kl,
     clip_fraction,
     clipped_surrogate_loss,
     explained_variance,
     learning_rate,
     ppo_update,
-    train_gym,
     value_loss,
 )
 
 __all__ = [
     "ActorCritic",
     "Batch",
-    "MLPActorCritic",
     "PPOConfig",
     "RolloutBuffer",
     "TrainHistory",

@@ -5,8 +5,9 @@ Roles:
 - ``ppo_update``: normalize advantages -> minibatch epochs -> ratio -> clipped surrogate, (clipped) value
   loss, entropy bonus -> grad clip -> approx_kl / clipfrac -> target-KL early stop -> diagnostics (with
   the batch's raw advantage, value and return scale).
-- ``MLPActorCritic`` and ``train_gym``: a plain Gaussian agent and the serial single-process trainer for
-  any gymnasium Box env (tests, debugging). The distributed learner reuses ``ppo_update`` unchanged.
+Two loops run this one update: ``clear.rl.learner`` (the finetune stage's DD-PPO learner) and
+``clear.rl.gym_trainer.train_gym`` (the serial trainer for gymnasium Box envs and
+``clear.models.actor_critic.MLPActorCritic``).
 
 Agent interface (what ``ppo_update`` needs): ``agent(obs, actions) -> (logprob, entropy, value)``, each
 (B,), i.e. the agent's ``forward`` evaluates stored actions. Going through ``forward`` (not a custom
@@ -21,22 +22,15 @@ and, for partial batches, knows how many samples each minibatch has across the g
 
 from __future__ import annotations
 
-import logging
-import math
-import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
-import gymnasium as gym
-import numpy as np
 import torch
 from torch import Tensor, nn
 
-from clear.config import ConfigError
-from clear.rl.buffer import Batch, Obs, RolloutBuffer
-
-log = logging.getLogger(__name__)
+from clear.config import ConfigError, check
+from clear.rl.buffer import Batch, Obs
 
 LR_SCHEDULES = ("constant", "linear")
 
@@ -68,44 +62,36 @@ class PPOConfig:
 
     def validate(self, world_size: int = 1) -> None:
         """Raise ConfigError naming the first bad key."""
-        for key in ("total_batch", "minibatch", "epochs"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"config key '{key}': must be >= 1, got {getattr(self, key)}")
+        check(self, "total_batch", "minibatch", "epochs", ge=1)
         if world_size < 1:
             raise ConfigError(f"world_size must be >= 1, got {world_size}")
         if self.total_batch % self.minibatch:
-            raise ConfigError(f"config key 'minibatch': {self.minibatch} must divide total_batch {self.total_batch}")
+            raise ConfigError(
+                f"config key 'minibatch': must divide total_batch {self.total_batch}, got {self.minibatch}"
+            )
         if self.total_batch % world_size:
             raise ConfigError(
-                f"config key 'total_batch': {self.total_batch} must be divisible by the {world_size} learners"
+                f"config key 'total_batch': must be divisible by the {world_size} learners, got {self.total_batch}"
             )
         if self.minibatch % world_size:
             raise ConfigError(
-                f"config key 'minibatch': {self.minibatch} must be divisible by the {world_size} learners"
+                f"config key 'minibatch': must be divisible by the {world_size} learners, got {self.minibatch}"
             )
         if self.norm_adv and self.minibatch // world_size < 2:
             raise ConfigError(
-                "config key 'minibatch': advantage normalization needs >= 2 samples per learner minibatch"
+                "config key 'minibatch': advantage normalization needs >= 2 samples per learner minibatch, "
+                f"got {self.minibatch} over {world_size} learner(s)"
             )
-        if not self.clip > 0:
-            raise ConfigError(f"config key 'clip': must be > 0, got {self.clip}")
-        if not 0 < self.gamma <= 1:
-            raise ConfigError(f"config key 'gamma': must be in (0, 1], got {self.gamma}")
-        if not 0 <= self.gae_lambda <= 1:
-            raise ConfigError(f"config key 'gae_lambda': must be in [0, 1], got {self.gae_lambda}")
-        for key in ("ent_coef", "vf_coef"):
-            if getattr(self, key) < 0:
-                raise ConfigError(f"config key '{key}': must be >= 0, got {getattr(self, key)}")
-        if not self.max_grad_norm > 0:
-            raise ConfigError(f"config key 'max_grad_norm': must be > 0, got {self.max_grad_norm}")
-        if not self.lr > 0:
-            raise ConfigError(f"config key 'lr': must be > 0, got {self.lr}")
+        check(self, "clip", gt=0)
+        check(self, "gamma", gt=0, le=1)
+        check(self, "gae_lambda", ge=0, le=1)
+        check(self, "ent_coef", "vf_coef", ge=0)
+        check(self, "max_grad_norm", "lr", gt=0)
         if self.lr_schedule not in LR_SCHEDULES:
-            raise ConfigError(f"config key 'lr_schedule': {self.lr_schedule!r} is not one of {LR_SCHEDULES}")
-        if self.value_clip is not None and not self.value_clip > 0:
-            raise ConfigError(f"config key 'value_clip': must be > 0 or None, got {self.value_clip}")
-        if self.target_kl is not None and not self.target_kl > 0:
-            raise ConfigError(f"config key 'target_kl': must be > 0 or None, got {self.target_kl}")
+            raise ConfigError(f"config key 'lr_schedule': must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        for key in ("value_clip", "target_kl"):  # None: off
+            if getattr(self, key) is not None:
+                check(self, key, gt=0)
 
 
 def learning_rate(config: PPOConfig, update: int, num_updates: int) -> float:
@@ -317,179 +303,3 @@ def _std(x: Tensor) -> float:
 
 def _parameters(optimizer: torch.optim.Optimizer) -> list[Tensor]:
     return [p for group in optimizer.param_groups for p in group["params"]]
-
-
-# -- a plain Gaussian agent for gymnasium Box envs ----------------------------------------------------------------
-def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias: float = 0.0) -> nn.Linear:
-    """CleanRL's orthogonal init."""
-    nn.init.orthogonal_(layer.weight, std)
-    nn.init.constant_(layer.bias, bias)
-    return layer
-
-
-class MLPActorCritic(nn.Module):
-    """CleanRL's continuous-action agent: separate tanh MLPs, diagonal Gaussian, state-independent log std.
-
-    Actions are sampled from the unbounded Gaussian and stored as sampled; only the copy sent to the env
-    is clipped to the action space (``train_gym`` does that), so log-probs stay exact.
-    """
-
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 64):
-        super().__init__()
-        self.critic = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, hidden)),
-            nn.Tanh(),
-            layer_init(nn.Linear(hidden, hidden)),
-            nn.Tanh(),
-            layer_init(nn.Linear(hidden, 1), std=1.0),
-        )
-        self.actor_mean = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, hidden)),
-            nn.Tanh(),
-            layer_init(nn.Linear(hidden, hidden)),
-            nn.Tanh(),
-            layer_init(nn.Linear(hidden, act_dim), std=0.01),
-        )
-        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
-
-    def get_value(self, x: Tensor) -> Tensor:
-        """V(x), shape (B,)."""
-        return self.critic(x).squeeze(-1)
-
-    def distribution(self, x: Tensor) -> torch.distributions.Normal:
-        mean = self.actor_mean(x)
-        return torch.distributions.Normal(mean, self.actor_logstd.expand_as(mean).exp())
-
-    def get_action_and_value(self, x: Tensor, action: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """(action, logprob, entropy, value); samples an action unless one is given."""
-        dist = self.distribution(x)
-        if action is None:
-            action = dist.sample()
-        return action, dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.get_value(x)
-
-    def forward(self, obs: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``ppo_update``'s interface: (logprob, entropy, value) of stored actions."""
-        _, logprob, entropy, value = self.get_action_and_value(obs, actions)
-        return logprob, entropy, value
-
-
-# -- serial single-process trainer --------------------------------------------------------------------------------
-@dataclass
-class TrainHistory:
-    """What ``train_gym`` returns."""
-
-    agent: MLPActorCritic
-    updates: list[dict[str, float]] = field(default_factory=list)  # per update: diagnostics, SPS, global_step
-    episodes: list[tuple[int, float, int]] = field(default_factory=list)  # (global_step, return, length)
-
-    def mean_return(self, last: int = 10) -> float:
-        """Mean undiscounted return of the last ``last`` finished episodes (nan if none)."""
-        returns = [ret for _, ret, _ in self.episodes[-last:]]
-        return float(np.mean(returns)) if returns else float("nan")
-
-
-def train_gym(
-    env_id: str,
-    config: PPOConfig,
-    total_timesteps: int,
-    num_envs: int = 4,
-    seed: int = 0,
-    hidden: int = 64,
-    reward_scale: float = 1.0,
-    env_kwargs: dict | None = None,
-) -> TrainHistory:
-    """Train ``MLPActorCritic`` with PPO on a gymnasium Box env, serially in this process.
-
-    ``config.total_batch`` is the rollout size (T = total_batch / num_envs steps per env); the run does
-    ``total_timesteps // total_batch`` updates. Rewards are multiplied by ``reward_scale`` for learning
-    only (recorded episode returns are unscaled). Episodes are auto-reset in the same step
-    (``AutoresetMode.SAME_STEP``) so truncated episodes bootstrap from their true final observation.
-    """
-    config.validate()
-    if config.total_batch % num_envs:
-        raise ConfigError(f"config key 'total_batch': {config.total_batch} must be divisible by num_envs {num_envs}")
-    num_steps = config.total_batch // num_envs
-    num_updates = total_timesteps // config.total_batch
-    if num_updates < 1:
-        raise ValueError(f"total_timesteps {total_timesteps} is less than one total_batch ({config.total_batch})")
-
-    torch.manual_seed(seed)
-    envs = gym.vector.SyncVectorEnv(
-        [lambda: gym.make(env_id, **(env_kwargs or {})) for _ in range(num_envs)],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-    )
-    if not isinstance(envs.single_action_space, gym.spaces.Box):
-        raise ValueError(f"{env_id}: train_gym needs a Box action space, got {envs.single_action_space}")
-    if envs.single_observation_space.shape is None:
-        raise ValueError(f"{env_id}: train_gym needs a fixed-shape observation space")
-    obs_dim = int(np.prod(envs.single_observation_space.shape))
-    act_dim = int(np.prod(envs.single_action_space.shape))
-    low, high = envs.single_action_space.low, envs.single_action_space.high
-
-    agent = MLPActorCritic(obs_dim, act_dim, hidden)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=config.lr, eps=1e-5)
-    buffer = RolloutBuffer(num_steps, num_envs, (obs_dim,), act_dim)
-    generator = torch.Generator().manual_seed(seed)
-    history = TrainHistory(agent=agent)
-
-    def as_obs(x: np.ndarray) -> Tensor:
-        return torch.as_tensor(np.asarray(x, dtype=np.float32)).reshape(-1, obs_dim)
-
-    next_obs = as_obs(envs.reset(seed=seed)[0])
-    envs.action_space.seed(seed)
-    episode_return, episode_length = np.zeros(num_envs), np.zeros(num_envs, dtype=int)
-    global_step, start = 0, time.perf_counter()
-    try:
-        for update in range(num_updates):
-            optimizer.param_groups[0]["lr"] = learning_rate(config, update, num_updates)
-            buffer.reset()
-            for step in range(num_steps):
-                global_step += num_envs
-                obs = next_obs
-                with torch.no_grad():
-                    action, logprob, _, value = agent.get_action_and_value(obs)
-                env_action = np.clip(action.numpy().reshape(num_envs, *low.shape), low, high)
-                raw_next, reward, terminated, truncated, info = envs.step(env_action)
-                buffer.add(
-                    obs,
-                    action,
-                    logprob,
-                    value,
-                    torch.as_tensor(reward * reward_scale),
-                    torch.as_tensor(terminated),
-                    torch.as_tensor(truncated),
-                )
-                if truncated.any():
-                    final_obs = as_obs(np.stack(info["final_obs"][truncated]))
-                    with torch.no_grad():
-                        buffer.set_final_values(step, torch.as_tensor(truncated), agent.get_value(final_obs))
-                next_obs = as_obs(raw_next)
-
-                episode_return += reward
-                episode_length += 1
-                for env in np.flatnonzero(terminated | truncated):
-                    history.episodes.append((global_step, float(episode_return[env]), int(episode_length[env])))
-                    episode_return[env], episode_length[env] = 0.0, 0
-
-            with torch.no_grad():
-                last_values = agent.get_value(next_obs)
-            batch = buffer.finish(last_values, config.gamma, config.gae_lambda)
-            stats = ppo_update(agent, optimizer, batch, config, generator=generator)
-
-            sps = global_step / (time.perf_counter() - start)
-            stats.update(global_step=float(global_step), sps=sps, mean_return=history.mean_return(10))
-            history.updates.append(stats)
-            log.info(
-                "update %d/%d step %d SPS %.0f return(last 10) %.1f approx_kl %.4f clipfrac %.3f ev %.3f",
-                update + 1,
-                num_updates,
-                global_step,
-                sps,
-                stats["mean_return"],
-                stats["approx_kl"],
-                stats["clipfrac"],
-                stats["explained_variance"],
-            )
-    finally:
-        envs.close()
-    return history
