@@ -67,7 +67,7 @@ def stage_config(checkpoint: Path, actors: int, samples: int, root: Path, extra:
 
 
 def build_policy(config: FinetuneConfig):
-    """The stage's acting policy, built as ``train_loop_per_worker`` builds it."""
+    """The stage's acting policy, built as ``clear.rl.learner.run_learner`` builds it."""
     from clear.models.acting import FrozenVLAPolicy, build_actor_critic
     from clear.models.checkpoint import model_from_payload, read_checkpoint
 

@@ -301,7 +301,7 @@ def checkpoints(root: Path) -> list[dict[str, Any]]:
     """Every Ray Train checkpoint of the run: its counters, Adam step count and write time."""
     import torch
 
-    from pipelines.finetune import TRAIN_STATE_FILE
+    from clear.rl.learner import TRAIN_STATE_FILE
 
     found = []
     # Each once: runs/finetune/latest links to the identity folder the glob also finds.

@@ -26,10 +26,10 @@ from clear.models.checkpoint import CheckpointError, CheckpointNotFoundError, re
 from clear.models.policies import BASE_PLAN
 from clear.models.policy_checkpoint import save_policy_checkpoint
 from clear.models.synthetic import save_tiny_random_vla, tiny_random_vla
+from clear.rl.learner import ENV_SETTINGS
 from clear.rollout.episode_result import EpisodeResult, read_csv
 from clear.runs.tracking import Tracker, TrackingConfig
 from pipelines.evaluate import DEFAULT_CONFIG, EvaluateConfig, EvaluateRecipe, main, run_evaluate
-from pipelines.finetune import ENV_SETTINGS
 from pipelines.prep import OPEN_LOOP_HORIZONS_S, PrepConfig, drive_route
 
 MODES = {"IL": "IL", "CLEAR": "IL+RL", "expert": "privileged"}

@@ -15,14 +15,13 @@ from mlflow.tracking import MlflowClient
 from clear.config import ConfigError, load_config
 from clear.models.policy_checkpoint import load_policy_checkpoint
 from clear.models.synthetic import save_tiny_random_vla
+from clear.rl.learner import FINETUNED_FILE, TRAIN_STATE_FILE
+from clear.rl.learner_metrics import simulator_seconds
 from pipelines.finetune import (
     DEFAULT_CONFIG,
-    FINETUNED_FILE,
     SCALING_LADDER,
-    TRAIN_STATE_FILE,
     FinetuneConfig,
     run_finetune,
-    simulator_seconds,
 )
 
 PAPER_CONFIG = Path(DEFAULT_CONFIG).with_name("finetune_paper.yaml")
@@ -47,7 +46,7 @@ def test_local_default_file_equals_the_defaults_the_pipelines_use():
 
 
 def test_the_initial_policy_is_drawn_from_the_seed():
-    from pipelines.finetune import initial_actor_critic
+    from clear.rl.learner import initial_actor_critic
 
     def weights(seed):
         agent = initial_actor_critic(_config([f"seed={seed}", "policy.hidden=16"]), feature_dim=8)
@@ -60,7 +59,7 @@ def test_the_initial_policy_is_drawn_from_the_seed():
 
 
 def test_every_nth_checkpoint_goes_to_mlflow():
-    from pipelines.finetune import to_mlflow
+    from clear.rl.learner import to_mlflow
 
     # checkpoint_every 20: checkpoints at 20, 40, ...; every 25th of them is update 500, 1000, ...
     logged = [u for u in range(20, 6105, 20) if to_mlflow(u, 20, 25)]
