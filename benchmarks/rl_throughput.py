@@ -186,10 +186,12 @@ def finetune_run(config: FinetuneConfig) -> dict:
     """The stage, then every figure over updates 2..N from its MLflow history."""
     from mlflow.tracking import MlflowClient
 
-    from pipelines.finetune import run_finetune
+    from clear.runs.recipe import run_stage
+    from pipelines.finetune import FinetuneRecipe
 
     started, cpu_before = time.perf_counter(), machine_cpu()
-    recipe, _, metrics = run_finetune(config)
+    recipe = FinetuneRecipe(config)
+    metrics = run_stage(recipe).metrics
     wall = time.perf_counter() - started
     cpu_busy = busy_share(cpu_before, machine_cpu())
     client = MlflowClient(tracking_uri=recipe.tracker.uri)

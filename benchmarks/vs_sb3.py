@@ -182,12 +182,14 @@ def run_clear(
     """
     from _finetune_runs import bench_finetune_config
 
-    from pipelines.finetune import run_finetune
+    from clear.runs.recipe import run_stage
+    from pipelines.finetune import FinetuneRecipe
 
     overrides = [*extra, *(sb3_shape(actors) if shape is None else shape)]
     config = bench_finetune_config(checkpoint, root, f"vs_sb3_{actors}", samples, overrides)
     started = time.perf_counter()
-    recipe, _, metrics = run_finetune(config)
+    recipe = FinetuneRecipe(config)
+    metrics = run_stage(recipe).metrics
     from mlflow.tracking import MlflowClient
 
     tags = MlflowClient(tracking_uri=recipe.tracker.uri).get_run(recipe.tracker.run_id).data.tags

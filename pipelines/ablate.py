@@ -63,12 +63,14 @@ from clear.eval.policies import EXPERT
 from clear.eval.tables import write_csv_rows
 from clear.models.acting import ACTION_SPACES
 from clear.rollout.episode_result import EpisodeResult, read_csv
+from clear.runs.identity import stage_identity
 from clear.runs.job_paths import check_job_paths
-from clear.runs.stages import StageOptions, StageRun, stage_identity
+from clear.runs.recipe import run_stage
+from clear.runs.stages import StageOptions, StageRun
 from clear.runs.store import scrub
 from clear.runs.tracking import PARENT_TAG, Tracker, probe_tracking
-from pipelines.evaluate import LABEL_PATTERN, run_evaluate
-from pipelines.finetune import run_finetune
+from pipelines.evaluate import LABEL_PATTERN, EvaluateRecipe, read_summary
+from pipelines.finetune import FinetuneRecipe
 from pipelines.full import STAGES, FullConfig, add_force_argument, check_forced, run_stage_list, set_key
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "ablate.yaml"
@@ -327,7 +329,9 @@ def run_ablation(
         ref_summary: dict[str, Any] = {}
         if config.ablation.references:
             ref_config = arm_evaluate_config(config, {"IL": vla, "expert": EXPERT}, None, dataset)
-            _, ref_summary = run_evaluate(ref_config, StageOptions("evaluate" in forced, parent_id))
+            ref_summary = read_summary(
+                run_stage(EvaluateRecipe(ref_config, StageOptions("evaluate" in forced, parent_id)))
+            )
             references = ref_summary["closed_loop"]
             if ablation == "reproduce":  # per-route episodes, as the arms have: the CI of CLEAR - IL needs them
                 reference_runs = reference_arm_runs(read_csv(ref_summary["artifacts"]["results"]), ("IL", "expert"))
@@ -533,16 +537,16 @@ def _run_arm_seed(
     status = "FAILED"
     try:
         finetune = arm_finetune_config(config, arm, seed, vla)
-        recipe, finetuned, _ = run_finetune(finetune, StageOptions("finetune" in forced, child_id))
-        assert recipe.result is not None
-        evaluate = arm_evaluate_config(config, {arm.name: str(finetuned)}, recipe.result.producer_run_id, dataset)
-        _, summary = run_evaluate(evaluate, StageOptions("evaluate" in forced, child_id))
+        finetuned = run_stage(FinetuneRecipe(finetune, StageOptions("finetune" in forced, child_id)))
+        checkpoint = finetuned.outputs["checkpoint"]
+        evaluate = arm_evaluate_config(config, {arm.name: str(checkpoint)}, finetuned.producer_run_id, dataset)
+        summary = read_summary(run_stage(EvaluateRecipe(evaluate, StageOptions("evaluate" in forced, child_id))))
         results = tuple(read_csv(summary["artifacts"]["results"]))
         metrics = {"samples": float(arm.columns["samples"])}
         for suite, numbers in summary["closed_loop"][arm.name].items():
             metrics.update({f"{suite}/{m}": float(numbers[m]) for m in ABLATION_METRICS})
         tracker.log_metrics(metrics, step=0)
-        tracker.set_tags({"finetune_run_id": recipe.result.producer_run_id, "finetuned_checkpoint": str(finetuned)})
+        tracker.set_tags({"finetune_run_id": finetuned.producer_run_id, "finetuned_checkpoint": str(checkpoint)})
         status = "FINISHED"
         return ArmRun(arm.name, seed, results, dict(arm.columns))
     finally:

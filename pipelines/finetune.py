@@ -48,9 +48,11 @@ from clear.rl.ppo import PPOConfig
 from clear.rollout import SimPoolConfig
 from clear.rollout.preemption import PreemptionConfig
 from clear.rollout.stepper import CollectionConfig
+from clear.runs.identity import identity_config, stage_identity
 from clear.runs.job_paths import check_stage_paths, resolve_runs_root
+from clear.runs.recipe import StageOutputs, add_force_flag, run_stage
 from clear.runs.shared_storage import check_shared_storage
-from clear.runs.stages import StageOptions, StageResult, StageRun, add_force_flag, identity_config, stage_identity
+from clear.runs.stages import StageOptions, StageRun
 from clear.runs.store import ensure_local, scrub
 from clear.runs.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 
@@ -554,7 +556,10 @@ def train_loop_per_worker(loop_config: dict) -> None:
 
 # -- the driver -------------------------------------------------------------------------------------------
 class FinetuneRecipe:
-    """setup -> train -> save_checkpoint -> cleanup (``setup`` may find a verified result: ``cached``)."""
+    """validate -> setup -> run (train) -> outputs (finetuned.pt) -> cleanup, as ``clear.runs.recipe.run_stage``
+    drives it."""
+
+    name = "finetune"
 
     def __init__(self, config: FinetuneConfig, options: StageOptions | None = None):
         self.config = config
@@ -566,7 +571,8 @@ class FinetuneRecipe:
         self.vla_base_weights: str | None = None  # the folder of the VLA's base weights: learners load it too
         self.identity = ""
         self.stage: StageRun | None = None
-        self.cached: StageResult | None = None
+        self.final: Path | None = None  # finetuned.pt, once run() exported it
+        self.last_report: dict[str, float] = {}  # Ray Train's last report of this run ({}: reused)
 
     def identify(self) -> str:
         """Check the VLA checkpoint (before anything starts) and compute this run's identity from it."""
@@ -594,15 +600,19 @@ class FinetuneRecipe:
         )
         return self.identity
 
-    @property
-    def output(self) -> Path:
-        """This identity's folder (finetuned.pt, ray_train/)."""
-        assert self.stage is not None, "setup() first"
-        return self.stage.folder
+    def validate(self) -> str:
+        probe_tracking(self.config.tracking)
+        return self.identify()
 
-    @property
-    def result(self) -> StageResult | None:
-        return self.stage.result if self.stage is not None else None
+    def tags(self) -> dict[str, str]:
+        cfg = self.config
+        return {
+            "config_hash": config_hash(identity_config(cfg)),
+            "action_space": cfg.policy.action_space,
+            "scaling_point": str(cfg.scaling_point),
+            "pretrain_checkpoint": cfg.pretrain_checkpoint,
+            "pretrain_dataset_hash": str(self.vla_extra.get("dataset_hash", "")),
+        }
 
     def learner_inputs(self) -> dict[str, str]:
         """What every learner reads, by config key: the VLA checkpoint and, for a LoRA one, the base
@@ -614,21 +624,6 @@ class FinetuneRecipe:
 
     def setup(self) -> None:
         cfg = self.config
-        probe_tracking(cfg.tracking)
-        self.identify()  # fails before anything starts
-        self.stage = StageRun(cfg.runs_root, "finetune", self.identity, self.tracker, self.options)
-        self.cached = self.stage.open(
-            to_dict(cfg),
-            {
-                "config_hash": config_hash(identity_config(cfg)),
-                "action_space": cfg.policy.action_space,
-                "scaling_point": str(cfg.scaling_point),
-                "pretrain_checkpoint": cfg.pretrain_checkpoint,
-                "pretrain_dataset_hash": str(self.vla_extra.get("dataset_hash", "")),
-            },
-        )
-        if self.cached is not None:
-            return
         self.owns_ray = connect(cfg.cluster)
         # Learners on other nodes load the VLA and write Ray Train checkpoints under the stage folder.
         check_shared_storage({"runs_root": cfg.runs_root}, self.learner_inputs())
@@ -637,11 +632,11 @@ class FinetuneRecipe:
 
             self.board = start_rollout_board()
 
-    def train(self):
+    def run(self) -> None:
         cfg = self.config
         assert self.stage is not None
         storage_path, storage_filesystem = self.stage.train_storage()  # ray_train/: the folder's, or the store's
-        return fit_learner_group(
+        result = fit_learner_group(
             train_loop_per_worker,
             {"config": cfg, "run_id": self.tracker.run_id, "board": self.board, "identity": self.identity},
             num_workers=cfg.num_learners,
@@ -654,73 +649,33 @@ class FinetuneRecipe:
             max_failures=cfg.max_failures,
             keep_checkpoints=cfg.keep_checkpoints,
         )
+        self.last_report = dict(result.metrics or {})
+        self.final = export_checkpoint_file(result, FINETUNED_FILE, self.stage.folder, "finetuning")
+        self.tracker.log_artifact(self.final, artifact_path="checkpoints")
 
-    def save_checkpoint(self, result) -> Path:
-        assert self.stage is not None
-        final = export_checkpoint_file(result, FINETUNED_FILE, self.output, "finetuning")
-        self.tracker.log_artifact(final, artifact_path="checkpoints")
-        self.stage.complete({"checkpoint": final})
-        return final
+    def outputs(self) -> StageOutputs:
+        assert self.final is not None
+        return StageOutputs({"checkpoint": self.final})
 
-    def logged_metrics(self) -> dict[str, float]:
-        """The latest value of each metric of the run that made the outputs (a reused one too)."""
-        assert self.stage is not None and self.stage.result is not None
-        from mlflow.exceptions import MlflowException
-
+    def cleanup(self) -> None:
         try:
-            return dict(self.tracker.client.get_run(self.stage.result.producer_run_id).data.metrics)
-        except MlflowException:  # made under another tracking store: its outputs still verified
-            return {}
-
-    def cleanup(self, status: str) -> None:
-        try:
-            if self.stage is not None:
-                self.stage.close(status)
-        finally:
             if self.board is not None:
                 import ray
 
                 ray.kill(self.board)
                 self.board = None
+        finally:
             if self.owns_ray:
                 shutdown()
-
-
-def run_finetune(config: FinetuneConfig, options: StageOptions | None = None) -> tuple[FinetuneRecipe, Path, dict]:
-    """The whole stage (or its verified earlier result); the MLflow run ends FINISHED, FAILED or KILLED.
-
-    Returns (recipe, finetuned.pt, the last update's metrics: Ray Train's last report, or MLflow's
-    latest values for a reused result).
-    """
-    recipe = FinetuneRecipe(config, options)
-    status = "FAILED"
-    try:
-        recipe.setup()
-        if recipe.cached is not None:
-            final = recipe.cached.outputs["checkpoint"]
-            metrics = recipe.logged_metrics()
-        else:
-            result = recipe.train()
-            final = recipe.save_checkpoint(result)
-            metrics = dict(result.metrics or {}) or recipe.logged_metrics()
-        status = "FINISHED"
-    except KeyboardInterrupt:
-        status = "KILLED"
-        raise
-    finally:
-        recipe.cleanup(status)
-    return recipe, final, metrics
 
 
 @stage_main
 def main(argv: list[str] | None = None) -> Path:
     config, args = parse_stage_command(FinetuneConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv, add_force_flag)
-    recipe, final, metrics = run_finetune(config, StageOptions(force=args.force))
-    print(
-        f"finetune: checkpoint {final} after {int(metrics.get('samples', 0))} samples "
-        f"(MLflow run {recipe.tracker.run_id})",
-        file=sys.stderr,
-    )
+    result = run_stage(FinetuneRecipe(config, StageOptions(force=args.force)))
+    final = result.outputs["checkpoint"]
+    samples = int(result.metrics.get("samples", 0))
+    print(f"finetune: checkpoint {final} after {samples} samples (MLflow run {result.mlflow_run_id})", file=sys.stderr)
     return final
 
 

@@ -40,13 +40,15 @@ from clear.config import (
     validate_section,
 )
 from clear.envs.drive_env import DriveEnvConfig
+from clear.runs.identity import stage_identity
 from clear.runs.job_paths import check_stage_paths, resolve_runs_root
-from clear.runs.stages import StageOptions, StageResult, StageRun, stage_identity
+from clear.runs.recipe import Recipe, run_stage
+from clear.runs.stages import StageOptions, StageResult, StageRun
 from clear.runs.tracking import Tracker, TrackingConfig, probe_tracking
-from pipelines.evaluate import EvaluateConfig, run_evaluate
-from pipelines.finetune import FinetuneConfig, run_finetune
-from pipelines.prep import PrepConfig, run_prep
-from pipelines.pretrain import PretrainConfig, run_pretrain
+from pipelines.evaluate import EvaluateConfig, EvaluateRecipe
+from pipelines.finetune import FinetuneConfig, FinetuneRecipe
+from pipelines.prep import PrepConfig, PrepRecipe
+from pipelines.pretrain import PretrainConfig, PretrainRecipe
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "full.yaml"
 SUMMARY_FILE = "summary.json"
@@ -54,10 +56,10 @@ SUMMARY_FILE = "summary.json"
 
 @dataclass(frozen=True)
 class Stage:
-    """One row of the pipeline: how to run the stage, and which of its keys earlier stages' outputs set."""
+    """One row of the pipeline: the stage's recipe, and which of its keys earlier stages' outputs set."""
 
     name: str  # also its section in FullConfig
-    run: Callable[[Any, StageOptions], StageResult]  # (its config section, options) -> its result
+    recipe: Callable[[Any, StageOptions], Recipe]  # (its config section, options) -> the recipe run_stage runs
     # (dotted) key -> (earlier stage, output name); the output name RUN_ID hands over that stage's MLflow run id
     inputs: Mapping[str, tuple[str, str]] = field(default_factory=dict)
 
@@ -82,37 +84,13 @@ def set_key(config: Any, dotted: str, value: Any) -> None:
         setattr(config, leaf, value)
 
 
-def _prep(config: PrepConfig, options: StageOptions) -> StageResult:
-    recipe, _ = run_prep(config, options)
-    assert recipe.result is not None
-    return recipe.result
-
-
-def _pretrain(config: PretrainConfig, options: StageOptions) -> StageResult:
-    recipe, _ = run_pretrain(config, options)
-    assert recipe.result is not None
-    return recipe.result
-
-
-def _finetune(config: FinetuneConfig, options: StageOptions) -> StageResult:
-    recipe, _, _ = run_finetune(config, options)
-    assert recipe.result is not None
-    return recipe.result
-
-
-def _evaluate(config: EvaluateConfig, options: StageOptions) -> StageResult:
-    recipe, _ = run_evaluate(config, options)
-    assert recipe.result is not None
-    return recipe.result
-
-
 STAGES: tuple[Stage, ...] = (
-    Stage("prep", _prep),
-    Stage("pretrain", _pretrain, {"data_dir": ("prep", "dataset")}),
-    Stage("finetune", _finetune, {"pretrain_checkpoint": ("pretrain", "checkpoint")}),
+    Stage("prep", PrepRecipe),
+    Stage("pretrain", PretrainRecipe, {"data_dir": ("prep", "dataset")}),
+    Stage("finetune", FinetuneRecipe, {"pretrain_checkpoint": ("pretrain", "checkpoint")}),
     Stage(
         "evaluate",
-        _evaluate,
+        EvaluateRecipe,
         {
             "policies.IL": ("pretrain", "checkpoint"),  # the IL row: the pretrained VLA's own plan
             "policies.CLEAR": ("finetune", "checkpoint"),
@@ -264,7 +242,7 @@ def run_stage_list(
             set_key(section, key, value)
         options = StageOptions(force=stage.name in forced, parent_run_id=parent_run_id)
         with config_section(stage.name):  # a stage's own config errors name their key under its section
-            results[stage.name] = stage.run(section, options)
+            results[stage.name] = run_stage(stage.recipe(section, options))
     return results
 
 
@@ -279,19 +257,9 @@ def run_stages(config: FullConfig, forced: tuple[str, ...], parent_run_id: str, 
             "identity": result.identity,
             "folder": str(result.folder),
             "outputs": {key: str(path) for key, path in result.outputs.items()},
-            "metrics": _latest_metrics(tracker, result.producer_run_id),
+            "metrics": result.metrics,
         }
     return {"mlflow_uri": tracker.uri, "parent_run_id": parent_run_id, "forced": list(forced), "stages": stages}
-
-
-def _latest_metrics(tracker: Tracker, run_id: str) -> dict[str, float]:
-    """Each metric's latest value on the run that made a stage's outputs ({} if this store lacks it)."""
-    from mlflow.exceptions import MlflowException
-
-    try:
-        return dict(tracker.client.get_run(run_id).data.metrics)
-    except MlflowException:
-        return {}
 
 
 @stage_main

@@ -36,23 +36,16 @@ from clear.config import (
     config_section,
     parse_stage_command,
     stage_main,
-    to_dict,
     validate_section,
 )
 from clear.data.shards import DatasetError, Sample, load_split, load_tokenizer_json, read_manifest, verify_shards
 from clear.envs.open_loop import open_loop_metrics
 from clear.models.vla import VLAConfig
+from clear.runs.identity import hash_payload, identity_config, stage_identity
 from clear.runs.job_paths import check_stage_paths, resolve_runs_root
+from clear.runs.recipe import StageOutputs, add_force_flag, run_stage
 from clear.runs.shared_storage import check_shared_storage
-from clear.runs.stages import (
-    StageOptions,
-    StageResult,
-    StageRun,
-    add_force_flag,
-    hash_payload,
-    identity_config,
-    stage_identity,
-)
+from clear.runs.stages import StageOptions, StageRun
 from clear.runs.store import ensure_local
 from clear.runs.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 
@@ -379,7 +372,9 @@ def train_loop_per_worker(loop_config: dict) -> None:
 
 # -- the driver -------------------------------------------------------------------------------------------
 class PretrainRecipe:
-    """setup -> train -> save_checkpoint -> cleanup (``setup`` may find a verified result: ``cached``)."""
+    """validate -> setup -> run (train) -> outputs (vla.pt) -> cleanup, as ``clear.runs.recipe.run_stage`` drives it."""
+
+    name = "pretrain"
 
     def __init__(self, config: PretrainConfig, options: StageOptions | None = None):
         self.config = config
@@ -389,7 +384,7 @@ class PretrainRecipe:
         self.tracker = Tracker(config.tracking)
         self.identity = ""
         self.stage: StageRun | None = None
-        self.cached: StageResult | None = None
+        self.final: Path | None = None  # vla.pt, once run() exported it
 
     def identify(self) -> str:
         """Check the dataset (before anything starts) and compute this run's identity from it."""
@@ -406,33 +401,22 @@ class PretrainRecipe:
         self.identity = stage_identity("pretrain", self.config, {"dataset": dataset_content_hash(self.manifest)})
         return self.identity
 
-    @property
-    def output(self) -> Path:
-        """This identity's folder (vla.pt, ray_train/)."""
-        assert self.stage is not None, "setup() first"
-        return self.stage.folder
+    def validate(self) -> str:
+        probe_tracking(self.config.tracking)
+        return self.identify()
 
-    @property
-    def result(self) -> StageResult | None:
-        return self.stage.result if self.stage is not None else None
+    def tags(self) -> dict[str, str]:
+        return {
+            "dataset_manifest_hash": self.manifest["config_hash"],
+            "dataset_content_hash": dataset_content_hash(self.manifest),
+            "data_dir": self.config.data_dir,
+            "config_hash": config_hash(identity_config(self.config)),
+        }
 
     def setup(self) -> None:
-        probe_tracking(self.config.tracking)
-        self.identify()  # fails before anything starts
-        self.stage = StageRun(self.config.runs_root, "pretrain", self.identity, self.tracker, self.options)
-        self.cached = self.stage.open(
-            to_dict(self.config),
-            {
-                "dataset_manifest_hash": self.manifest["config_hash"],
-                "dataset_content_hash": dataset_content_hash(self.manifest),
-                "data_dir": self.config.data_dir,
-                "config_hash": config_hash(identity_config(self.config)),
-            },
-        )
-        if self.cached is None:
-            self.owns_ray = connect(self.config.cluster)
-            # Learners on other nodes read the dataset and write checkpoints under the stage folder.
-            check_shared_storage({"runs_root": self.config.runs_root}, self.learner_inputs())
+        self.owns_ray = connect(self.config.cluster)
+        # Learners on other nodes read the dataset and write checkpoints under the stage folder.
+        check_shared_storage({"runs_root": self.config.runs_root}, self.learner_inputs())
 
     def learner_inputs(self) -> dict[str, str]:
         """What every learner reads, by config key: the dataset and the base weights' folder (InternVL3-1B)."""
@@ -444,11 +428,11 @@ class PretrainRecipe:
             inputs["model.pretrained_path"] = str(base)
         return inputs
 
-    def train(self):
+    def run(self) -> None:
         cfg = self.config
         assert self.stage is not None
         storage_path, storage_filesystem = self.stage.train_storage()  # ray_train/: the folder's, or the store's
-        return fit_learner_group(
+        result = fit_learner_group(
             train_loop_per_worker,
             {
                 "config": cfg,
@@ -466,47 +450,24 @@ class PretrainRecipe:
             max_failures=cfg.max_failures,
             keep_checkpoints=cfg.keep_checkpoints,
         )
+        self.final = export_checkpoint_file(result, CHECKPOINT_FILE, self.stage.folder, "pretraining")
+        self.tracker.log_artifact(self.final, artifact_path="checkpoints")
 
-    def save_checkpoint(self, result) -> Path:
-        assert self.stage is not None
-        final = export_checkpoint_file(result, CHECKPOINT_FILE, self.output, "pretraining")
-        self.tracker.log_artifact(final, artifact_path="checkpoints")
-        self.stage.complete({"checkpoint": final})
-        return final
+    def outputs(self) -> StageOutputs:
+        assert self.final is not None
+        return StageOutputs({"checkpoint": self.final})
 
-    def cleanup(self, status: str) -> None:
-        try:
-            if self.stage is not None:
-                self.stage.close(status)
-        finally:
-            if self.owns_ray:
-                shutdown()
-
-
-def run_pretrain(config: PretrainConfig, options: StageOptions | None = None) -> tuple[PretrainRecipe, Path]:
-    """The whole stage (or its verified earlier result); the MLflow run ends FINISHED, FAILED or KILLED."""
-    recipe = PretrainRecipe(config, options)
-    status = "FAILED"
-    try:
-        recipe.setup()
-        if recipe.cached is not None:
-            final = recipe.cached.outputs["checkpoint"]
-        else:
-            final = recipe.save_checkpoint(recipe.train())
-        status = "FINISHED"
-    except KeyboardInterrupt:
-        status = "KILLED"
-        raise
-    finally:
-        recipe.cleanup(status)
-    return recipe, final
+    def cleanup(self) -> None:
+        if self.owns_ray:
+            shutdown()
 
 
 @stage_main
 def main(argv: list[str] | None = None) -> Path:
     config, args = parse_stage_command(PretrainConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv, add_force_flag)
-    recipe, final = run_pretrain(config, StageOptions(force=args.force))
-    print(f"pretrain: checkpoint {final} (MLflow run {recipe.tracker.run_id})", file=sys.stderr)
+    result = run_stage(PretrainRecipe(config, StageOptions(force=args.force)))
+    final = result.outputs["checkpoint"]
+    print(f"pretrain: checkpoint {final} (MLflow run {result.mlflow_run_id})", file=sys.stderr)
     return final
 
 

@@ -1,6 +1,6 @@
 """Chaos run of the finetune stage: simulator actors and a learner SIGKILLed at random moments.
 
-One real finetune stage run (``pipelines.finetune.run_finetune``: Ray Train learner, Ray simulator pool,
+One real finetune stage run (``run_stage(FinetuneRecipe(config))``: Ray Train learner, Ray simulator pool,
 sqlite MLflow, tiny random VLA) on an embedded Ray node. A chaos thread SIGKILLs ``--sim-kills``
 simulator actor processes and, once, the Ray Train worker (the learner), at seeded random moments of a
 ``--window`` seconds long window that opens when the first simulator actor is up. At the end it reads
@@ -348,7 +348,8 @@ def chaos_run(args: argparse.Namespace, root: Path, result: dict[str, Any]) -> N
 
     from clear.config import load_config
     from clear.models.synthetic import save_tiny_random_vla
-    from pipelines.finetune import DEFAULT_CONFIG, FinetuneConfig, run_finetune
+    from clear.runs.recipe import run_stage
+    from pipelines.finetune import DEFAULT_CONFIG, FinetuneConfig, FinetuneRecipe
 
     vla = save_tiny_random_vla(root / "vla.pt", texts=("Follow the lane. Target speed 20 m/s.",))
     settings = [f"{k}={v}" for k, v in base_overrides(root, vla).items()] + list(args.overrides)
@@ -389,9 +390,12 @@ def chaos_run(args: argparse.Namespace, root: Path, result: dict[str, Any]) -> N
     chaos.start()
     started = time.time()
     metrics: dict[str, float] = {}
-    recipe = None
+    recipe = FinetuneRecipe(config)
+    finished = None
     try:
-        recipe, final, metrics = run_finetune(config)
+        finished = run_stage(recipe)
+        final = finished.outputs["checkpoint"]
+        metrics = recipe.last_report or finished.metrics  # Ray Train's last report (MLflow's if reused)
     except Exception:  # noqa: BLE001 - the failure is the finding: report it with the MLflow state
         result["error"] = traceback.format_exc()
         final = None
@@ -401,9 +405,9 @@ def chaos_run(args: argparse.Namespace, root: Path, result: dict[str, Any]) -> N
     result["stage_wall_s"] = round(time.time() - started, 1)
 
     client = MlflowClient(tracking_uri=config.tracking.tracking_uri)
-    if recipe is not None:
+    if finished is not None:
         run_id = recipe.tracker.run_id
-    else:  # the stage raised before returning its recipe: this store holds only its run
+    else:  # the stage raised before it finished: this store holds only its run
         experiment = client.get_experiment_by_name(config.tracking.experiment)
         runs = client.search_runs([experiment.experiment_id]) if experiment is not None else []
         run_id = runs[0].info.run_id if runs else None

@@ -178,7 +178,7 @@ def test_finetune_refuses_a_policy_speed_dt_the_vla_was_not_trained_with(tmp_pat
         [f"pretrain_checkpoint={checkpoint}", f"runs_root={tmp_path / 'runs'}", "policy.speed_dt=0.5"],
     )
     with pytest.raises(ConfigError, match="config key 'policy.speed_dt'.*vla.pt"):
-        finetune.FinetuneRecipe(config).setup()
+        finetune.FinetuneRecipe(config).validate()
 
 
 def _saved_policy(vla_and_tokenizer, tmp_path):

@@ -44,6 +44,7 @@ def with_light(tmp_path, state: str, protocol: str = "leaderboard"):
 def prep_drive(env, tmp_path):
     """prep's episode on route 0 of ``env``'s route file: (rows, record, the prep config)."""
     from clear.config import load_config
+    from clear.envs.expert_driving import drive_route
     from pipelines import prep
 
     routes = env.backend.route_files["longest6"]
@@ -52,7 +53,7 @@ def prep_drive(env, tmp_path):
         prep.DEFAULT_CONFIG,
         ["env.backend=carla", f"env.carla.route_files.train={routes}", "num_routes=2", f"runs_root={tmp_path}"],
     )
-    rows, record = prep.drive_route(env, 0, config)
+    rows, record = drive_route(env, 0, config)
     return rows, record, config
 
 
@@ -151,7 +152,7 @@ def test_the_expert_steers_back_onto_the_route(tmp_path):
 
 
 def test_prep_labels_a_carla_route_driven_by_the_route_expert(tmp_path, monkeypatch):
-    from pipelines import prep
+    from clear.envs.expert_driving import MAX_LOGGED_VEHICLES
 
     crawl = fake_carla.Actor.set_autopilot
 
@@ -170,7 +171,7 @@ def test_prep_labels_a_carla_route_driven_by_the_route_expert(tmp_path, monkeypa
     assert np.abs(path[:, 1]).max() < 0.1 and np.all(np.diff(path[:, 0]) > 0)  # straight ahead, 1 m apart
     later = np.array(rows[len(rows) // 2]["speed_waypoints"])
     assert later.max() > 5.0  # cruising: the speed labels come from the driven trajectory
-    futures = [np.array(r["vehicles_future"]).reshape(prep.MAX_LOGGED_VEHICLES, -1, 2)[0] for r in rows]
+    futures = [np.array(r["vehicles_future"]).reshape(MAX_LOGGED_VEHICLES, -1, 2)[0] for r in rows]
     tracked = [f for f in futures if np.isfinite(f).all()]  # the nearest car within 50 m, at every horizon
     assert tracked and all(f[0, 0] > 0 for f in tracked)  # ahead of the ego: tracked by actor id over steps
     assert {r["commentary"] for r in rows} <= {

@@ -33,7 +33,9 @@ from clear.envs.controller import ControllerConfig
 from clear.envs.drive_env import DriveEnvConfig, HighwayBackendConfig
 from clear.envs.labels import LabelConfig
 from clear.envs.reward import RewardConfig
+from clear.eval.open_loop import OpenLoopConfig
 from clear.eval.validation import ValidationConfig
+from clear.eval.videos import VideoConfig
 from clear.models.acting import PolicyConfig
 from clear.models.vla import VLAConfig
 from clear.rl.ppo import PPOConfig
@@ -43,7 +45,7 @@ from clear.rollout.stepper import CollectionConfig
 from clear.runs.tracking import TrackingConfig
 from pipelines import ablate, evaluate, finetune, full, prep, pretrain, sim_demo
 from pipelines.ablate import AblateConfig, AblationConfig, ReproductionConfig
-from pipelines.evaluate import EvaluateConfig, OpenLoopConfig, VideoConfig
+from pipelines.evaluate import EvaluateConfig
 from pipelines.finetune import FinetuneConfig
 from pipelines.full import FullConfig
 from pipelines.prep import PrepConfig

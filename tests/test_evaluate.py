@@ -18,8 +18,10 @@ from mlflow.tracking import MlflowClient
 from clear.config import ConfigError, StageInputError, load_config, to_dict
 from clear.data.shards import read_manifest, write_manifest, write_shard
 from clear.envs import DriveEnv, make_env, make_env_config
+from clear.envs.expert_driving import OPEN_LOOP_HORIZONS_S, drive_route
 from clear.eval.aggregate import paired_difference, summarize
 from clear.eval.policies import ExpertPolicy, VLAPlanPolicy, load_acting_policy
+from clear.eval.report import baseline_differences, closed_loop_summaries
 from clear.eval.tables import closed_loop_markdown, closed_loop_rows, csv_text, differences_markdown
 from clear.models.acting import FrozenVLAPolicy, PolicyConfig, build_actor_critic
 from clear.models.checkpoint import CheckpointError, CheckpointNotFoundError, read_checkpoint
@@ -27,10 +29,11 @@ from clear.models.policies import BASE_PLAN
 from clear.models.policy_checkpoint import save_policy_checkpoint
 from clear.models.synthetic import save_tiny_random_vla, tiny_random_vla
 from clear.rollout.episode_result import EpisodeResult, read_csv
+from clear.runs.recipe import run_stage
 from clear.runs.tracking import Tracker, TrackingConfig
-from pipelines.evaluate import DEFAULT_CONFIG, EvaluateConfig, EvaluateRecipe, main, run_evaluate
+from pipelines.evaluate import DEFAULT_CONFIG, EvaluateConfig, EvaluateRecipe, main, read_summary
 from pipelines.finetune import ENV_SETTINGS
-from pipelines.prep import OPEN_LOOP_HORIZONS_S, PrepConfig, drive_route
+from pipelines.prep import PrepConfig
 
 MODES = {"IL": "IL", "CLEAR": "IL+RL", "expert": "privileged"}
 # 2 policy steps per second (5 simulator frames each): a route's episode is 2.5x fewer VLA forwards than at
@@ -221,7 +224,7 @@ def _cells(markdown: str, header_start: str) -> list[list[str]]:
 def test_closed_loop_tables_follow_the_papers_layout(inputs, tmp_path):
     recipe = _recipe(inputs, tmp_path)
     recipe.results = _synthetic_results()
-    summaries = recipe.summaries()
+    summaries = closed_loop_summaries(recipe.results, list(recipe.config.policies), recipe.config.suites)
     markdown = closed_loop_markdown(summaries, MODES)
 
     longest6 = _cells(markdown.split("## bench2drive")[0], "| Method | Mode | DS")
@@ -276,7 +279,8 @@ def test_closed_loop_tables_follow_the_papers_layout(inputs, tmp_path):
 def test_paired_differences_against_the_baseline_row(inputs, tmp_path):
     recipe = _recipe(inputs, tmp_path)
     recipe.results = _synthetic_results()
-    differences = recipe.differences()
+    cfg = recipe.config
+    differences = baseline_differences(recipe.results, list(cfg.policies), cfg.suites, cfg.baseline)
     assert {(d.suite, d.policy, d.result.metric) for d in differences} == {
         (s, p, m)
         for s in ("longest6", "bench2drive")
@@ -294,7 +298,7 @@ def test_paired_differences_against_the_baseline_row(inputs, tmp_path):
     table = _cells(differences_markdown(differences), "| Suite | Policy")
     assert table[0] == ["Suite", "Policy", "vs", "Metric", "Difference", "95% CI", "Routes", "CI excludes 0"]
     assert table[1] == ["longest6", "CLEAR", "IL", "DS", "10.00", "[10.00, 10.00]", "3", "yes"]
-    assert _recipe(inputs, tmp_path, "baseline=null").differences() == []
+    assert baseline_differences(recipe.results, list(cfg.policies), cfg.suites, None) == []
 
 
 # --- config and input errors ---------------------------------------------------------------------------------
@@ -345,7 +349,7 @@ def test_bad_inputs_fail_in_setup_before_any_run(inputs, tmp_path, case):
         error, match = StageInputError, "finetune_run_id: no MLflow run"
     recipe = EvaluateRecipe(load_config(EvaluateConfig, DEFAULT_CONFIG, _overrides(inputs, tmp_path, *extra)))
     with pytest.raises(error, match=match):
-        recipe.setup()
+        recipe.validate()
     assert recipe.tracker.run_id is None  # no MLflow run was started
 
 
@@ -369,8 +373,8 @@ def evaluated(inputs, tmp_path_factory):
         "video.routes=[{suite: bench2drive, route_id: 1}]",
         f"finetune_run_id={finetune.run_id}",
     )
-    recipe, summary = run_evaluate(load_config(EvaluateConfig, DEFAULT_CONFIG, overrides))
-    return recipe, summary, root
+    recipe = EvaluateRecipe(load_config(EvaluateConfig, DEFAULT_CONFIG, overrides))
+    return recipe, read_summary(run_stage(recipe)), root
 
 
 def _flat(values, prefix=""):
@@ -473,7 +477,8 @@ def test_expert_row_on_sim_tagged_ray_actors(ray_cluster, inputs, tmp_path):
         "simulators.envs_per_actor=2",
         "simulators.groups_per_actor=1",
     )
-    recipe, summary = run_evaluate(load_config(EvaluateConfig, DEFAULT_CONFIG, overrides))
+    recipe = EvaluateRecipe(load_config(EvaluateConfig, DEFAULT_CONFIG, overrides))
+    summary = read_summary(run_stage(recipe))
     run = MlflowClient(tracking_uri=recipe.tracker.uri).get_run(recipe.tracker.run_id)
     assert run.data.tags["simulator_node_ids"] == ray_cluster.sim_node_id
     assert set(summary["closed_loop"]["expert"]) == {"bench2drive", "longest6"}

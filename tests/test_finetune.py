@@ -15,13 +15,15 @@ from mlflow.tracking import MlflowClient
 from clear.config import ConfigError, load_config
 from clear.models.policy_checkpoint import load_policy_checkpoint
 from clear.models.synthetic import save_tiny_random_vla
+from clear.runs.recipe import run_stage
+from clear.runs.stages import StageResult
 from pipelines.finetune import (
     DEFAULT_CONFIG,
     FINETUNED_FILE,
     SCALING_LADDER,
     TRAIN_STATE_FILE,
     FinetuneConfig,
-    run_finetune,
+    FinetuneRecipe,
     simulator_seconds,
 )
 
@@ -163,11 +165,16 @@ SMOKE_VALIDATION = {
 }
 
 
+def finetune_stage(config: FinetuneConfig) -> tuple[FinetuneRecipe, StageResult]:
+    recipe = FinetuneRecipe(config)
+    return recipe, run_stage(recipe)
+
+
 @pytest.fixture(scope="module")
 def smoke_run(ray_cluster, vla_checkpoint, tmp_path_factory):
     root = tmp_path_factory.mktemp("finetune")
-    recipe, final, metrics = run_finetune(_config(_overrides(root, vla_checkpoint, **SMOKE_VALIDATION)))
-    return recipe, final, metrics, root
+    recipe, result = finetune_stage(_config(_overrides(root, vla_checkpoint, **SMOKE_VALIDATION)))
+    return recipe, result.outputs["checkpoint"], recipe.last_report, root
 
 
 def test_smoke_finetune_places_by_tag_logs_and_saves_a_policy(smoke_run, ray_cluster):
@@ -224,7 +231,7 @@ def test_smoke_finetune_places_by_tag_logs_and_saves_a_policy(smoke_run, ray_clu
     assert "checkpoints/finetuned.pt" in artifacts and "checkpoints/update_000002" in artifacts
     assert "checkpoints/update_000001" in artifacts  # mlflow_checkpoint_every 1: every checkpoint
     # Two updates checkpointed, keep_checkpoints 1: only the latest is left on Ray Train's storage.
-    left = sorted(p for p in (recipe.output / "ray_train").glob("*/checkpoint_*") if p.is_dir())
+    left = sorted(p for p in (recipe.stage.folder / "ray_train").glob("*/checkpoint_*") if p.is_dir())
     assert len(left) == 1, left
 
     policy, payload = load_policy_checkpoint(final)
@@ -251,8 +258,8 @@ def test_rerun_of_the_same_identity_reuses_and_a_changed_one_is_new(smoke_run, v
     import pipelines.finetune as finetune
 
     monkeypatch.setattr(finetune, "connect", lambda *a, **k: pytest.fail("Ray started for a cached result"))
-    again, final_again, metrics_again = run_finetune(_config(_overrides(root, vla_checkpoint, **SMOKE_VALIDATION)))
-    assert final_again == final and again.cached is not None and metrics_again["samples"] == 128
+    _, again = finetune_stage(_config(_overrides(root, vla_checkpoint, **SMOKE_VALIDATION)))
+    assert again.outputs["checkpoint"] == final and again.reused_from is not None and again.metrics["samples"] == 128
     # A key that changes what is learned is another identity; one that changes how it runs is not.
     changed = finetune.FinetuneRecipe(
         _config(_overrides(root, vla_checkpoint, total_samples=256, **SMOKE_VALIDATION))
@@ -287,7 +294,8 @@ def test_killed_simulator_mid_run_is_survived_with_exact_sample_accounting(
     killed: list = []
     killer = threading.Thread(target=_kill_first_simulator_after, args=(3.0, killed), daemon=True)
     killer.start()
-    recipe, _, metrics = run_finetune(_config(_overrides(root, vla_checkpoint, total_samples=960)))
+    recipe, result = finetune_stage(_config(_overrides(root, vla_checkpoint, total_samples=960)))
+    metrics = recipe.last_report  # Ray Train's last report
     killer.join(timeout=5)
     assert killed, "the simulator actor was never seen alive"
     assert metrics["lost_episodes"] >= 1 and metrics["dropped_steps"] >= 1
@@ -336,7 +344,8 @@ def test_killed_learner_restarts_from_the_latest_checkpoint(ray_cluster, vla_che
     earlier = {actor.actor_id for actor in _train_workers()}
     killer = threading.Thread(target=_kill_learner_after_first_checkpoint, args=(storage, killed, earlier), daemon=True)
     killer.start()
-    recipe, final, metrics = run_finetune(config)
+    recipe, result = finetune_stage(config)
+    final, metrics = result.outputs["checkpoint"], recipe.last_report  # Ray Train's last report
     killer.join(timeout=5)
     assert killed, "no learner was killed"
     assert recipe.identity == identity

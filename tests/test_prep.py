@@ -11,8 +11,10 @@ import pytest
 from clear.config import ConfigError, load_config
 from clear.data.shards import DatasetError, load_split, read_manifest, verify_shards
 from clear.envs import DriveEnv
+from clear.envs.expert_driving import drive_route, expert_summary
+from clear.runs.recipe import run_stage
 from pipelines import prep
-from pipelines.prep import DEFAULT_CONFIG, PrepConfig, PrepRecipe, drive_route, expert_summary, run_prep
+from pipelines.prep import DEFAULT_CONFIG, PrepConfig, PrepRecipe
 
 
 def _where(tmp_path):
@@ -34,8 +36,8 @@ def _config(tmp_path, *overrides):
 @pytest.fixture(scope="module")
 def dataset(ray_cluster, tmp_path_factory):
     folder = tmp_path_factory.mktemp("prep")
-    recipe, manifest = run_prep(_config(folder))
-    return recipe.root, manifest, ray_cluster, folder
+    result = run_stage(PrepRecipe(_config(folder)))
+    return result.folder, read_manifest(result.folder), ray_cluster, folder
 
 
 def test_prep_writes_a_manifest_that_matches_its_shards(dataset):
@@ -130,18 +132,19 @@ def test_expert_episode_without_failure_keeps_every_sample():
 
 
 def recipe_identity(where) -> str:
-    return PrepRecipe(_config(where)).stage.identity
+    return PrepRecipe(_config(where)).identity
 
 
 def test_rerun_with_the_same_config_reuses_and_another_config_goes_elsewhere(dataset, monkeypatch):
     root, manifest, _, where = dataset
     monkeypatch.setattr(prep, "connect", lambda *a, **k: pytest.fail("Ray started for a cached dataset"))
     rechunked = _config(where, "routes_per_task=2")  # chunking does not change the data
-    recipe, again = run_prep(rechunked)
-    assert recipe.root == root and again["created_unix"] == manifest["created_unix"]
-    assert recipe.result is not None and recipe.result.reused_from is not None
+    result = run_stage(PrepRecipe(rechunked))
+    again = read_manifest(result.folder)
+    assert result.folder == root and again["created_unix"] == manifest["created_unix"]
+    assert result.reused_from is not None
     other = PrepRecipe(_config(where, "num_routes=5"))
-    assert other.root.parent == root.parent and other.root != root  # its own folder: nothing to refuse
+    assert other.identity != result.identity  # its own folder: nothing to refuse
     assert other.hash != manifest["config_hash"]
 
 

@@ -8,14 +8,18 @@ from mlflow.tracking import MlflowClient
 
 from clear.config import ConfigError, StageInputError, load_config
 from clear.models.checkpoint import load_checkpoint
+from clear.runs.recipe import run_stage
 from pipelines import pretrain
 from pipelines.prep import DEFAULT_CONFIG as PREP_CONFIG
-from pipelines.prep import PrepConfig, run_prep
-from pipelines.pretrain import DEFAULT_CONFIG, PretrainConfig, PretrainRecipe, run_pretrain
+from pipelines.prep import PrepConfig, PrepRecipe
+from pipelines.pretrain import DEFAULT_CONFIG, PretrainConfig, PretrainRecipe
 
 
 def _run_pretrain(overrides):
-    return run_pretrain(load_config(PretrainConfig, DEFAULT_CONFIG, overrides))
+    """(the recipe, its StageResult's checkpoint, the StageResult)."""
+    recipe = PretrainRecipe(load_config(PretrainConfig, DEFAULT_CONFIG, overrides))
+    result = run_stage(recipe)
+    return recipe, result.outputs["checkpoint"], result
 
 
 @pytest.fixture(scope="module")
@@ -26,8 +30,12 @@ def pretrained(ray_cluster, tmp_path_factory):
         f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}",
         f"tracking.artifact_root={root / 'art'}",
     ]
-    prep, _ = run_prep(
-        load_config(PrepConfig, PREP_CONFIG, [*where, "num_routes=4", "max_steps_per_route=60", "routes_per_task=2"])
+    run_stage(
+        PrepRecipe(
+            load_config(
+                PrepConfig, PREP_CONFIG, [*where, "num_routes=4", "max_steps_per_route=60", "routes_per_task=2"]
+            )
+        )
     )
     overrides = [
         f"data_dir={root / 'runs' / 'prep' / 'latest'}",
@@ -37,7 +45,7 @@ def pretrained(ray_cluster, tmp_path_factory):
         f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}",
         f"tracking.artifact_root={root / 'art'}",
     ]
-    recipe, final = _run_pretrain(overrides)
+    recipe, final, _ = _run_pretrain(overrides)
     return recipe, final, overrides, root, ray_cluster
 
 
@@ -84,14 +92,14 @@ def test_outputs_live_in_the_identity_folder_and_a_rerun_reuses_them(pretrained,
     # The Ray Train run is named after the identity too; of its 3 epoch checkpoints keep_checkpoints=2 are left.
     assert len([p for p in ray_train.glob("checkpoint_*") if p.is_dir()]) == 2
     monkeypatch.setattr(pretrain, "connect", lambda *a, **k: pytest.fail("Ray started for a cached result"))
-    again, final_again = _run_pretrain(overrides)
-    assert final_again == final and again.cached is not None
+    again, final_again, result = _run_pretrain(overrides)
+    assert final_again == final and result.reused_from is not None
     assert again.tracker.run_id == recipe.tracker.run_id  # standalone: the run that made it, unchanged
     assert [step for step, _ in _history(again, "epoch")] == [1, 2, 3]
 
 
 def test_bad_pretrain_input_is_refused(tmp_path):
     with pytest.raises(StageInputError, match="no dataset manifest"):  # more cases: test_pretrain_learners.py
-        PretrainRecipe(load_config(PretrainConfig, DEFAULT_CONFIG, [f"data_dir={tmp_path}"])).setup()
+        PretrainRecipe(load_config(PretrainConfig, DEFAULT_CONFIG, [f"data_dir={tmp_path}"])).validate()
     with pytest.raises(ConfigError, match="preset"):
         load_config(PretrainConfig, DEFAULT_CONFIG, ["model.preset=gpt5"])

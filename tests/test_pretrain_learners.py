@@ -15,9 +15,10 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from clear.config import StageInputError, load_config
+from clear.runs.recipe import run_stage
 from pipelines.prep import DEFAULT_CONFIG as PREP_CONFIG
 from pipelines.prep import PrepConfig, PrepRecipe
-from pipelines.pretrain import DEFAULT_CONFIG, PretrainConfig, PretrainRecipe, rank_order, run_pretrain
+from pipelines.pretrain import DEFAULT_CONFIG, PretrainConfig, PretrainRecipe, rank_order
 
 LEARNERS = 2
 PAIR_RESOURCE = "learner_pair"  # a node offering two learner slots (conftest's learner node offers one)
@@ -52,10 +53,7 @@ def dataset(ray_cluster, tmp_path_factory) -> Path:
             ],
         )
     )
-    prep.setup()
-    prep.run()
-    prep.cleanup()
-    return prep.root  # <root>/runs/prep/<identity>
+    return run_stage(prep).folder  # <root>/runs/prep/<identity>
 
 
 def _config(dataset: Path, overrides: list[str]) -> PretrainConfig:
@@ -88,7 +86,8 @@ def test_two_learners_on_an_odd_sample_count_finish_with_equal_steps(ray_cluster
     node = ray_cluster.cluster.add_node(num_cpus=LEARNERS, resources={PAIR_RESOURCE: LEARNERS})
     ray_cluster.cluster.wait_for_nodes()
     try:
-        recipe, final = run_pretrain(_config(dataset, ["epochs=1", f"batch_size={batch_size}"]))
+        recipe = PretrainRecipe(_config(dataset, ["epochs=1", f"batch_size={batch_size}"]))
+        final = run_stage(recipe).outputs["checkpoint"]
     finally:
         ray_cluster.cluster.remove_node(node)
     client = MlflowClient(tracking_uri=recipe.tracker.uri)
@@ -102,7 +101,7 @@ def test_a_bad_dataset_is_one_line_naming_the_file(dataset, tmp_path):
     def refusal(data_dir: Path, *overrides: str) -> str:
         config = load_config(PretrainConfig, DEFAULT_CONFIG, [f"data_dir={data_dir}", *overrides])
         with pytest.raises(StageInputError) as error:
-            PretrainRecipe(config).setup()
+            PretrainRecipe(config).validate()
         message = str(error.value)
         assert "\n" not in message
         return message

@@ -269,10 +269,12 @@ def test_redact_hides_credentials_only():
 def test_prep_and_pretrain_on_the_cluster_keep_everything_in_the_store(ray_cluster, runs_uri, tmp_path, monkeypatch):
     """Shards driven on the sim node, the dataset fetched back after the cache is wiped, Ray Train's
     checkpoints written to the store by the learner node, vla.pt published and reused from there."""
+    from clear.data.shards import read_manifest
+    from clear.runs.recipe import run_stage
     from pipelines.prep import DEFAULT_CONFIG as PREP_CONFIG
-    from pipelines.prep import PrepConfig, run_prep
+    from pipelines.prep import PrepConfig, PrepRecipe
     from pipelines.pretrain import DEFAULT_CONFIG as PRETRAIN_CONFIG
-    from pipelines.pretrain import PretrainConfig, run_pretrain
+    from pipelines.pretrain import PretrainConfig, PretrainRecipe
 
     where = [f"runs_root={runs_uri}", f"tracking.tracking_uri=sqlite:///{tmp_path / 'mlflow.db'}"]
     where.append(f"tracking.artifact_root={tmp_path / 'art'}")
@@ -281,9 +283,12 @@ def test_prep_and_pretrain_on_the_cluster_keep_everything_in_the_store(ray_clust
     monkeypatch.setattr(
         RunsStore, "upload", lambda self, local: driver_uploads.append(Path(local).name) or real_upload(self, local)
     )
-    prep, manifest = run_prep(
+    prep = PrepRecipe(
         load_config(PrepConfig, PREP_CONFIG, [*where, "num_routes=2", "max_steps_per_route=30", "routes_per_task=1"])
     )
+    dataset = run_stage(prep)
+    manifest = read_manifest(dataset.folder)
+    assert prep.stage is not None
     store = prep.stage.store
     assert store is not None and {e["node_id"] for e in manifest["shards"]} == {ray_cluster.sim_node_id}
     identity = prep.stage.identity
@@ -294,17 +299,18 @@ def test_prep_and_pretrain_on_the_cluster_keep_everything_in_the_store(ray_clust
     monkeypatch.setattr(RunsStore, "upload", real_upload)
 
     shutil.rmtree(store.cache)  # the pretrain driver as a node that never saw the dataset
-    overrides = [*where, f"data_dir={prep.root}", "epochs=1", "batch_size=16"]
-    pretrain, checkpoint = run_pretrain(load_config(PretrainConfig, PRETRAIN_CONFIG, overrides))
-    assert pretrain.cached is None
+    overrides = [*where, f"data_dir={dataset.folder}", "epochs=1", "batch_size=16"]
+    pretrain = run_stage(PretrainRecipe(load_config(PretrainConfig, PRETRAIN_CONFIG, overrides)))
+    checkpoint = pretrain.outputs["checkpoint"]
+    assert pretrain.reused_from is None
     folder = f"pretrain/{pretrain.identity}"
     in_store = _objects(store, folder)
     assert {"vla.pt", COMPLETE_FILE} <= in_store
     assert any(name.startswith("ray_train/") for name in in_store)  # Ray Train wrote to the store...
-    assert not (pretrain.output / "ray_train").exists()  # ...not to the cache
+    assert not (pretrain.folder / "ray_train").exists()  # ...not to the cache
     digest = sha256_file(checkpoint)
 
     shutil.rmtree(store.cache)
-    again, checkpoint_again = run_pretrain(load_config(PretrainConfig, PRETRAIN_CONFIG, overrides))
-    assert again.cached is not None and again.identity == pretrain.identity  # reused: nothing trained
-    assert sha256_file(checkpoint_again) == digest
+    again = run_stage(PretrainRecipe(load_config(PretrainConfig, PRETRAIN_CONFIG, overrides)))
+    assert again.reused_from is not None and again.identity == pretrain.identity  # reused: nothing trained
+    assert sha256_file(again.outputs["checkpoint"]) == digest

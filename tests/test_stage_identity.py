@@ -24,24 +24,20 @@ import pyarrow.parquet as pq
 import pytest
 from mlflow.tracking import MlflowClient
 
-from clear.config import load_config
-from clear.runs.stages import (
-    COMPLETE_FILE,
-    LATEST,
-    StageBusyError,
-    StageOptions,
-    StageRun,
-    identity_config,
-    stage_identity,
-)
+from clear.config import load_config, to_dict
+from clear.data.shards import read_manifest
+from clear.runs.folder_lock import StageBusyError
+from clear.runs.identity import identity_config, stage_identity
+from clear.runs.recipe import run_stage
+from clear.runs.stages import COMPLETE_FILE, LATEST, StageOptions, StageRun
 from clear.runs.tracking import PARENT_TAG, MetricBuffer, Tracker, TrackingConfig
 from pipelines import full, pretrain
 from pipelines.finetune import DEFAULT_CONFIG as FINETUNE_CONFIG
 from pipelines.finetune import FinetuneConfig
 from pipelines.prep import DEFAULT_CONFIG as PREP_CONFIG
-from pipelines.prep import PrepConfig, run_prep
+from pipelines.prep import PrepConfig, PrepRecipe
 from pipelines.pretrain import DEFAULT_CONFIG as PRETRAIN_CONFIG
-from pipelines.pretrain import PretrainConfig, PretrainRecipe, run_pretrain
+from pipelines.pretrain import PretrainConfig, PretrainRecipe
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_PREP = ["num_routes=2", "max_steps_per_route=30", "routes_per_task=1"]
@@ -233,52 +229,56 @@ def test_metric_buffer_logs_each_step_once_across_a_resume(tmp_path):
 def workspace(ray_cluster, tmp_path_factory):
     """One runs folder and MLflow store for the end-to-end tests, with the tiny dataset already made."""
     root = tmp_path_factory.mktemp("stages")
-    recipe, manifest = run_prep(load_config(PrepConfig, PREP_CONFIG, [*_where(root), *TINY_PREP]))
-    return root, recipe.root, manifest
+    dataset = run_stage(PrepRecipe(load_config(PrepConfig, PREP_CONFIG, [*_where(root), *TINY_PREP])))
+    return root, dataset.folder, read_manifest(dataset.folder)
 
 
 def test_a_damaged_dataset_is_rebuilt_and_overwrite_leaves_no_stale_shard(workspace):
     root, _, _ = workspace
     # Four routes: three train routes, so one or two routes per task name the shards differently.
     overrides = [*_where(root), "num_routes=4", "max_steps_per_route=30", "routes_per_task=1", "seed=7"]
-    recipe, manifest = run_prep(load_config(PrepConfig, PREP_CONFIG, overrides))
-    shard = recipe.root / manifest["shards"][0]["file"]
+    made = run_stage(PrepRecipe(load_config(PrepConfig, PREP_CONFIG, overrides)))
+    manifest = read_manifest(made.folder)
+    shard = made.folder / manifest["shards"][0]["file"]
     shard.write_bytes(shard.read_bytes()[:-10])  # truncated after the fact
-    rebuilt, again = run_prep(load_config(PrepConfig, PREP_CONFIG, overrides))
-    assert rebuilt.root == recipe.root and rebuilt.result.reused_from is None  # not reused: rebuilt
+    rebuilt = run_stage(PrepRecipe(load_config(PrepConfig, PREP_CONFIG, overrides)))
+    again = read_manifest(rebuilt.folder)
+    assert rebuilt.folder == made.folder and rebuilt.reused_from is None  # not reused: rebuilt
     assert again["created_unix"] > manifest["created_unix"]
     assert pq.ParquetFile(shard).metadata.num_rows == manifest["shards"][0]["rows"]
 
     # Two routes per task instead of one: the same identity (same data), other shard names.
-    rechunked, third = run_prep(
-        load_config(PrepConfig, PREP_CONFIG, [*overrides, "routes_per_task=2", "overwrite=true"])
+    rechunked = run_stage(
+        PrepRecipe(load_config(PrepConfig, PREP_CONFIG, [*overrides, "routes_per_task=2", "overwrite=true"]))
     )
-    assert rechunked.root == recipe.root
-    on_disk = sorted(p.name for p in recipe.root.glob("*.parquet"))
+    third = read_manifest(rechunked.folder)
+    assert rechunked.folder == made.folder
+    on_disk = sorted(p.name for p in made.folder.glob("*.parquet"))
     assert on_disk == sorted(e["file"] for e in third["shards"]) != sorted(e["file"] for e in again["shards"])
 
 
 def test_a_changed_config_or_rebuilt_dataset_is_a_new_identity_never_a_resume(workspace):
     root, dataset, _ = workspace
     base = [*_where(root), f"data_dir={dataset}", "batch_size=16"]
-    one, one_ckpt = run_pretrain(load_config(PretrainConfig, PRETRAIN_CONFIG, [*base, "epochs=1"]))
-    two, two_ckpt = run_pretrain(load_config(PretrainConfig, PRETRAIN_CONFIG, [*base, "epochs=2"]))
+    one = run_stage(PretrainRecipe(load_config(PretrainConfig, PRETRAIN_CONFIG, [*base, "epochs=1"])))
+    two = run_stage(PretrainRecipe(load_config(PretrainConfig, PRETRAIN_CONFIG, [*base, "epochs=2"])))
+    one_ckpt, two_ckpt = one.outputs["checkpoint"], two.outputs["checkpoint"]
     assert one.identity != two.identity and one_ckpt.parent != two_ckpt.parent
-    assert one.tracker.run_id != two.tracker.run_id
+    assert one.mlflow_run_id != two.mlflow_run_id
     client = _client(root)
-    assert _steps(client, two.tracker.run_id, "epoch") == [1, 2]  # trained from scratch, not resumed
-    assert _steps(client, two.tracker.run_id, "val_l2_3s") == [0, 1, 2]
-    assert client.get_run(one.tracker.run_id).info.status == "FINISHED"
+    assert _steps(client, two.mlflow_run_id, "epoch") == [1, 2]  # trained from scratch, not resumed
+    assert _steps(client, two.mlflow_run_id, "val_l2_3s") == [0, 1, 2]
+    assert client.get_run(one.mlflow_run_id).info.status == "FINISHED"
 
     # Prep again with another seed: runs/prep/latest moves, and the default data_dir follows it.
-    other, _ = run_prep(load_config(PrepConfig, PREP_CONFIG, [*_where(root), *TINY_PREP, "seed=3"]))
-    assert (root / "runs" / "prep" / LATEST).resolve() == other.root
+    other = run_stage(PrepRecipe(load_config(PrepConfig, PREP_CONFIG, [*_where(root), *TINY_PREP, "seed=3"])))
+    assert (root / "runs" / "prep" / LATEST).resolve() == other.folder
     follows = PretrainRecipe(
         load_config(
             PretrainConfig, PRETRAIN_CONFIG, [*_where(root), f"data_dir={root / 'runs/prep/latest'}", "epochs=1"]
         )
     )
-    assert follows.config.data_dir == str(other.root)
+    assert follows.config.data_dir == str(other.folder)
     assert follows.identify() != one.identity  # same pretrain config, another dataset: another identity
 
 
@@ -314,7 +314,7 @@ def test_a_killed_run_resumes_its_checkpoint_in_the_same_mlflow_run_logging_each
     killer = threading.Thread(target=_kill_a_learner_once_checkpointed, args=(storage, killed, earlier), daemon=True)
     killer.start()
     with pytest.raises(Exception):  # noqa: B017 - whatever Ray Train raises for a dead worker group
-        run_pretrain(config())
+        run_stage(PretrainRecipe(config()))
     killer.join(timeout=5)
     assert killed, "no learner was killed"
     client = _client(root)
@@ -323,8 +323,9 @@ def test_a_killed_run_resumes_its_checkpoint_in_the_same_mlflow_run_logging_each
     assert len(_steps(client, run_id, "epoch")) < 8 and not (storage.parent / COMPLETE_FILE).exists()
     client.update_run(run_id, "RUNNING")  # what a killed driver leaves behind (this one could still say FAILED)
 
-    resumed, final = run_pretrain(config())
-    assert resumed.tracker.run_id == run_id  # the same MLflow run, reopened
+    resumed = run_stage(PretrainRecipe(config()))
+    final = resumed.outputs["checkpoint"]
+    assert resumed.mlflow_run_id == run_id  # the same MLflow run, reopened
     run = client.get_run(run_id)
     assert run.info.status == "FINISHED" and run.data.tags["attempts"] == "2"
     assert _steps(client, run_id, "epoch") == list(range(1, 9))  # each epoch once, none lost
@@ -341,7 +342,8 @@ def test_a_run_of_an_identity_another_process_runs_is_refused_on_the_command_lin
     root, dataset, _ = workspace
     overrides = [*_where(root), f"data_dir={dataset}", "epochs=3", "seed=5"]
     holder = PretrainRecipe(load_config(PretrainConfig, PRETRAIN_CONFIG, overrides))
-    holder.setup()  # holds the lock as a running pretrain would (it started Ray: none here, the fixture did)
+    holder.stage = StageRun(holder.config.runs_root, "pretrain", holder.validate(), holder.tracker)
+    holder.stage.open(to_dict(holder.config))  # holds the lock as a running pretrain would
     monkeypatch.setattr(pretrain, "connect", lambda *a, **k: pytest.fail("the refused run started Ray"))
     try:
         with pytest.raises(SystemExit) as exited:
@@ -351,7 +353,7 @@ def test_a_run_of_an_identity_another_process_runs_is_refused_on_the_command_lin
         assert len(lines) == 1 and "input error" in lines[0] and "already running" in lines[0]
         assert f"pid {os.getpid()}" in lines[0] and holder.tracker.run_id in lines[0]
     finally:
-        holder.cleanup("KILLED")
+        holder.stage.close("KILLED")
     assert _client(root).get_run(holder.tracker.run_id).info.status == "KILLED"
 
 

@@ -10,16 +10,84 @@ residual acts on the closed-loop waypoint command, not on the VLA's predicted tr
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from itertools import islice
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from clear.config import ConfigError, StageInputError, check
 from clear.envs.open_loop import open_loop_metrics
 
 # One held-out sample: (observation in the env's format, expert speed waypoints (N_w, 2),
 # logged vehicles at the horizons (V, H, 2), NaN where absent).
 OpenLoopSample = tuple[Mapping[str, Any], np.ndarray, np.ndarray]
+
+
+@dataclass
+class OpenLoopConfig:
+    """Open-loop L2 / collision rate of each VLA on held-out expert logs (the prep dataset's val split)."""
+
+    enabled: bool = True
+    data_dir: str = "runs/prep/latest"  # the prep stage's dataset folder
+    split: str = "val"  # held-out routes (prep splits by route)
+    horizons: list[float] = field(default_factory=lambda: [1.0, 2.0, 3.0])  # [s]; the dataset logs 1/2/3 s
+    batch_size: int = 32  # samples per VLA forward
+
+    def validate(self) -> None:
+        if not self.horizons or any(not h > 0 for h in self.horizons) or sorted(set(self.horizons)) != self.horizons:
+            raise ConfigError(f"config key 'horizons': needs increasing positive seconds, got {self.horizons}")
+        check(self, "batch_size", ge=1)
+        if not self.split.strip():
+            raise ConfigError(
+                f"config key 'split': must name a dataset split (prep writes train and val), got {self.split!r}"
+            )
+        self.data_dir = str(Path(self.data_dir).resolve())
+
+
+def check_open_loop_dataset(cfg: OpenLoopConfig, vlas: Mapping[str, tuple[str, Mapping[str, Any]]]) -> dict[str, Any]:
+    """The dataset's manifest once it can score every VLA (``vlas``: label -> (source, its checkpoint
+    payload)): its shards verify, it has the split and the horizons, and it labels the waypoints each VLA
+    predicts at the VLA's image size. One ``StageInputError`` / ``ConfigError`` naming the key otherwise."""
+    from clear.data.shards import DatasetError, read_manifest, verify_shards
+    from clear.models.vla import VLAConfig
+
+    try:
+        manifest = read_manifest(cfg.data_dir)
+        verify_shards(cfg.data_dir, manifest)
+    except DatasetError as error:
+        raise StageInputError(
+            f"open_loop.data_dir: {error}; point it at the prep stage's output or set open_loop.enabled=false"
+        ) from None
+    if cfg.split not in manifest.get("splits", {}):
+        raise ConfigError(
+            f"config key 'open_loop.split': the dataset {cfg.data_dir} has no split {cfg.split!r} "
+            f"(has {sorted(manifest.get('splits', {}))})"
+        )
+    if not manifest["splits"][cfg.split].get("samples"):
+        raise StageInputError(f"open_loop.data_dir: the {cfg.split} split of {cfg.data_dir} has no samples")
+    logged = [float(h) for h in manifest.get("open_loop_horizons_s", [])]
+    missing = [h for h in cfg.horizons if h not in logged]
+    if missing:
+        raise ConfigError(
+            f"config key 'open_loop.horizons': the dataset logs the other vehicles at {logged} s only, not at {missing}"
+        )
+    for label, (source, vla) in vlas.items():
+        try:
+            config = VLAConfig.from_dict(vla["config"])
+            config.check_labels(manifest["labels"], cfg.data_dir)
+        except ConfigError as error:
+            raise StageInputError(
+                f"policies.{label}: the VLA in {source} does not predict the waypoints the dataset "
+                f"{cfg.data_dir} labels ({error}); evaluate open loop on a dataset prepped with its labels"
+            ) from None
+        if [config.image_height, config.image_width] != list(manifest["image_shape"][:2]):
+            raise StageInputError(
+                f"policies.{label}: the VLA in {source} expects {config.image_height}x{config.image_width} "
+                f"images, the dataset {cfg.data_dir} has {manifest['image_shape'][:2]}"
+            )
+    return manifest
 
 
 def vla_open_loop(

@@ -1,18 +1,12 @@
 """Stage identity and the run folder it owns: a rerun never returns another config's result, and two
 runs never write into one folder.
 
-Identity. ``stage_identity(stage, config, inputs)`` hashes the stage's name, its resolved config and
-its inputs' content hashes (the dataset's shard checksums, the checkpoint file's SHA-256). Left out are
-the keys that only say where or how a stage runs, not what it computes: ``runs_root``, ``tracking``
-and ``cluster`` at any depth, and each config class's ``IDENTITY_EXCLUDE`` (dotted paths; e.g.
-pretrain's ``max_failures`` and ``cpus_per_worker``, and ``data_dir``, whose content is an input
-instead of its path). A changed config or a rebuilt input is a new identity: a new folder, a new Ray
-Train run and a new MLflow run, never a resume of another identity's checkpoint.
+Identity: ``clear.runs.identity`` (the stage's resolved config and its inputs' content hashes); a changed
+config or a rebuilt input is a new identity, so a new folder, Ray Train run and MLflow run.
 
 Layout, ``<runs_root>/<stage>/<identity>/``:
 
-    .lock          flock'd (exclusive, non-blocking) by the run in progress; it holds that run's pid,
-                   host, start time, command line and MLflow run id, which a refused second run prints
+    .lock          flock'd by the run in progress, naming it (``clear.runs.folder_lock``)
     run.json       the stage's MLflow run (id, tracking URI): a resumed stage reopens that run
     complete.json  written last, atomically: the outputs and the SHA-256 and size of each of their files
     ...            the stage's own files (Ray Train storage in ray_train/, vla.pt, dataset shards)
@@ -38,41 +32,16 @@ completed folder published there and fetched from there by a node that lacks it
 Folders of the same stage whose attempt died (lock free, no complete.json, MLflow run still RUNNING)
 are closed as KILLED by the next run of that stage, so no run stays RUNNING forever.
 
-Adopting it in a recipe (about ten lines; ``pipelines/pretrain.py`` is the model)::
-
-    @dataclass
-    class EvaluateConfig:
-        runs_root: str = "runs"  # outputs go to <runs_root>/evaluate/<identity>/
-        IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("checkpoint", "num_workers")  # where / how
-
-    def setup(self):                                   # EvaluateRecipe(config, options: StageOptions)
-        probe_tracking(cfg.tracking)
-        identity = stage_identity("evaluate", cfg, {"policy": sha256_file(cfg.checkpoint)})
-        self.stage = StageRun(cfg.runs_root, "evaluate", identity, self.tracker, self.options)
-        self.cached = self.stage.open(to_dict(cfg), tags={"policy": cfg.checkpoint})  # reuse/resume/new
-    def run(self):
-        if self.cached is not None:
-            return self.cached                         # .outputs["summary"], .mlflow_run_id
-        ...  # write into self.stage.folder; Ray Train: run_name=self.stage.run_name,
-             # storage_path=self.stage.folder / "ray_train"; log metrics via self.tracker
-        return self.stage.complete({"summary": self.stage.folder / "summary.json"})
-    def cleanup(self, status):
-        self.stage.close(status)                      # FAILED / KILLED unless completed; unlocks
-
-``full.py`` passes ``StageOptions(force=..., parent_run_id=...)`` and reads the ``StageResult``.
-The lock is ``fcntl.flock``: local file systems, and NFS on Linux (where flock is emulated by fcntl
-locks). A process killed with SIGKILL releases it with its file descriptors.
+A stage adopts all this by being a ``clear.runs.recipe.Recipe``: ``run_stage`` opens, completes and
+closes its ``StageRun``; ``full.py`` passes ``StageOptions(force=..., parent_run_id=...)``.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import fcntl
-import hashlib
 import json
 import os
 import shutil
-import socket
 import sys
 import time
 from collections.abc import Iterable, Mapping
@@ -85,73 +54,20 @@ from mlflow.exceptions import MlflowException
 from clear.atomic import write_json_atomic
 from clear.config import StageInputError
 from clear.data.shards import sha256_file
+from clear.runs.folder_lock import LOCK_FILE, FolderLock, try_flock
 from clear.runs.store import (
     COMPLETE_FILE,
     TRAIN_STORAGE,
     StoreMismatchError,
-    file_matches,
     open_store,
+    read_marker,
     scrub,
+    verify_outputs,
 )
 from clear.runs.tracking import PARENT_TAG, Tracker
 
-IDENTITY_LENGTH = 12  # hex digits: folder names stay short, collisions stay out of reach (48 bits)
-IDENTITY_VERSION = 1  # bump when what goes into an identity changes, so old folders are not reused
-SHARED_KEYS = frozenset({"runs_root", "tracking", "cluster"})  # where / how a stage runs, at any depth
-LOCK_FILE = ".lock"
 RUN_FILE = "run.json"
 LATEST = "latest"
-LOCK_TRIES = 5  # a peer closing orphans holds a sibling's lock for milliseconds: retry briefly first
-LOCK_RETRY_S = 0.1
-
-
-class StageBusyError(StageInputError):
-    """Another process runs the same stage identity (it holds the folder's lock)."""
-
-
-def identity_config(config: Any, exclude: Iterable[str] = ()) -> Any:
-    """``config`` as plain data without the keys that do not change what a stage computes.
-
-    Dataclasses contribute their ``IDENTITY_EXCLUDE`` (dotted paths below them); ``SHARED_KEYS`` go at
-    every depth.
-    """
-    exclude = set(exclude)
-    if dataclasses.is_dataclass(config) and not isinstance(config, type):
-        exclude |= set(getattr(type(config), "IDENTITY_EXCLUDE", ()))
-        items: Iterable[tuple[str, Any]] = ((f.name, getattr(config, f.name)) for f in dataclasses.fields(config))
-    elif isinstance(config, Mapping):
-        items = config.items()
-    elif isinstance(config, (list, tuple)):
-        return [identity_config(item) for item in config]
-    else:
-        return config
-    out = {}
-    for key, value in items:
-        key = str(key)
-        if key in SHARED_KEYS or key in exclude:
-            continue
-        below = [name.split(".", 1)[1] for name in exclude if name.startswith(key + ".")]
-        out[key] = identity_config(value, below)
-    return out
-
-
-def hash_payload(payload: Any, length: int = IDENTITY_LENGTH) -> str:
-    text = json.dumps(payload, sort_keys=True, default=str).encode()
-    return hashlib.sha256(text).hexdigest()[:length]
-
-
-def stage_identity(stage: str, config: Any, inputs: Mapping[str, str]) -> str:
-    """Short hex hash of the stage, its resolved config (see ``identity_config``) and its inputs' hashes."""
-    return hash_payload(
-        {"stage": stage, "version": IDENTITY_VERSION, "config": identity_config(config), "inputs": dict(inputs)}
-    )
-
-
-def add_force_flag(parser: Any) -> None:
-    """The ``--force`` flag of a stage's command line (``clear.config.parse_stage_command``)."""
-    parser.add_argument(
-        "--force", action="store_true", help="run again even if a verified result of this identity exists"
-    )
 
 
 @dataclass(frozen=True)
@@ -172,38 +88,12 @@ class StageResult:
     mlflow_run_id: str  # this run's record: the run that made the outputs, or the child noting reuse
     outputs: dict[str, Path] = field(default_factory=dict)
     reused_from: str | None = None  # the FINISHED run whose outputs were reused (None: made now)
+    metrics: dict[str, float] = field(default_factory=dict)  # the producer run's latest values (run_stage)
 
     @property
     def producer_run_id(self) -> str:
         """The run that made the outputs (and holds their metrics)."""
         return self.reused_from or self.mlflow_run_id
-
-
-def verify_outputs(folder: Path, marker: Mapping[str, Any]) -> str | None:
-    """None if every file complete.json lists is there with its size and checksum, else what is wrong."""
-    try:
-        files, outputs = dict(marker["files"]), dict(marker["outputs"])
-    except (KeyError, TypeError, ValueError):
-        return f"{folder / COMPLETE_FILE} is incomplete"
-    for relative, expected in sorted(files.items()):
-        path = folder / relative
-        if not path.is_file():
-            return f"{path} is missing"
-        if not file_matches(path, expected):
-            return f"{path} does not match its checksum (truncated or modified)"
-    for relative in outputs.values():
-        if not (folder / relative).exists():
-            return f"{folder / relative} is missing"
-    return None
-
-
-def read_marker(folder: Path) -> dict[str, Any] | None:
-    """The folder's complete.json (None if absent or unreadable: then the stage is not complete)."""
-    try:
-        marker = json.loads((folder / COMPLETE_FILE).read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    return marker if isinstance(marker, dict) else None
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -212,14 +102,6 @@ def _read_json(path: Path) -> dict[str, Any]:
     except (OSError, json.JSONDecodeError):
         return {}
     return payload if isinstance(payload, dict) else {}
-
-
-def _try_flock(fd: int, mode: int) -> bool:
-    try:
-        fcntl.flock(fd, mode | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return False
-    return True
 
 
 class StageRun:
@@ -249,59 +131,18 @@ class StageRun:
         self.run_name = f"{stage}-{identity}"  # the MLflow run name and the Ray Train run name
         self.resumed = False  # an earlier attempt's MLflow run was reopened
         self.result: StageResult | None = None
-        self._fd: int | None = None
+        self._folder_lock = FolderLock(self.folder, f"{stage} {identity}")
         self._started = False  # this StageRun started or reopened the MLflow run (and must end it)
 
     # -- the lock -----------------------------------------------------------------------------------
     def _lock(self) -> None:
         if self.stage_dir.exists() and not self.stage_dir.is_dir():
             raise StageInputError(f"{self.stage_dir} is a file, not a folder of {self.stage} runs: move it away")
-        self.folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
-        for attempt in range(LOCK_TRIES):
-            if _try_flock(fd, fcntl.LOCK_EX):
-                break
-            if attempt == LOCK_TRIES - 1:
-                holder = self._holder(fd)
-                os.close(fd)
-                raise StageBusyError(
-                    f"{self.stage} {self.identity} is already running in {self.folder}: {holder}. Wait "
-                    "for it to finish or stop it; this run changed nothing"
-                )
-            time.sleep(LOCK_RETRY_S)
-        self._fd = fd
+        self._folder_lock.acquire()
         self._write_holder()
 
-    def _holder(self, fd: int) -> str:
-        try:
-            info = json.loads(os.pread(fd, 1 << 16, 0).decode())
-            started = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(float(info["started_unix"])))
-            return (
-                f"pid {info['pid']} on {info['host']} since {started} "
-                f"(MLflow run {info.get('mlflow_run_id') or 'not started yet'}; command: {info.get('argv', '?')})"
-            )
-        except (OSError, ValueError, KeyError, TypeError):
-            return f"another process holds its lock {self.folder / LOCK_FILE}"
-
     def _write_holder(self) -> None:
-        assert self._fd is not None
-        info = {
-            "pid": os.getpid(),
-            "host": socket.gethostname(),
-            "started_unix": time.time(),
-            "argv": scrub(" ".join(sys.argv)),
-            "mlflow_run_id": self.tracker.run_id if self._started else None,
-        }
-        # Written in place: the lock belongs to this file's inode, which a rename would replace.
-        data = json.dumps(info).encode()
-        os.ftruncate(self._fd, 0)
-        os.pwrite(self._fd, data, 0)
-
-    def _unlock(self) -> None:
-        if self._fd is not None:
-            fcntl.flock(self._fd, fcntl.LOCK_UN)
-            os.close(self._fd)
-            self._fd = None
+        self._folder_lock.write_holder(self.tracker.run_id if self._started else None)
 
     # -- opening --------------------------------------------------------------------------------------
     def open(self, params: Mapping[str, Any], tags: Mapping[str, str] | None = None) -> StageResult | None:
@@ -460,7 +301,7 @@ class StageRun:
                 continue
             fd = os.open(lock, os.O_RDONLY)
             try:
-                if not _try_flock(fd, fcntl.LOCK_SH):
+                if not try_flock(fd, fcntl.LOCK_SH):
                     continue  # alive
                 try:
                     if self.tracker.status(run_id) == "RUNNING":
@@ -544,4 +385,4 @@ class StageRun:
                 self._started = False
                 self.tracker.end(status)
         finally:
-            self._unlock()
+            self._folder_lock.release()

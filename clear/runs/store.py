@@ -67,6 +67,33 @@ def file_matches(path: Path, expected: Mapping[str, Any]) -> bool:
     return path.stat().st_size == expected.get("bytes") and sha256_file(path) == expected.get("sha256")
 
 
+def verify_outputs(folder: Path, marker: Mapping[str, Any]) -> str | None:
+    """None if every file complete.json lists is there with its size and checksum, else what is wrong."""
+    try:
+        files, outputs = dict(marker["files"]), dict(marker["outputs"])
+    except (KeyError, TypeError, ValueError):
+        return f"{folder / COMPLETE_FILE} is incomplete"
+    for relative, expected in sorted(files.items()):
+        path = folder / relative
+        if not path.is_file():
+            return f"{path} is missing"
+        if not file_matches(path, expected):
+            return f"{path} does not match its checksum (truncated or modified)"
+    for relative in outputs.values():
+        if not (folder / relative).exists():
+            return f"{folder / relative} is missing"
+    return None
+
+
+def read_marker(folder: Path) -> dict[str, Any] | None:
+    """The folder's complete.json (None if absent or unreadable: then the stage is not complete)."""
+    try:
+        marker = json.loads((folder / COMPLETE_FILE).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return marker if isinstance(marker, dict) else None
+
+
 def uri_scheme(value: str) -> str | None:
     """``s3`` for ``s3://bucket/x``; None for a path (a Windows drive letter is not a scheme here)."""
     match = re.match(r"^([A-Za-z][A-Za-z0-9+.-]*)://", value)

@@ -1,0 +1,82 @@
+"""Closed-loop driving of one evaluated policy on one held-out suite, on a simulator pool, with progress.
+
+The episode runner drives the jobs (one per route and evaluation seed) on a pool built for this (policy,
+suite): a pool's envs drive one suite in one action space. Episodes follow the leaderboard protocol
+(CARLA LB2.0 rules, ``clear.envs.protocol``) and the policy acts deterministically (the Beta mean).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+
+from clear.envs import DriveEnvFactory
+from clear.eval.policies import LoadedPolicy
+from clear.rollout import SimPoolConfig, build_pool
+from clear.rollout.episode_result import EpisodeResult
+from clear.rollout.episode_runner import EpisodeJob, EpisodeRunner
+from clear.rollout.stepper import CollectionConfig
+
+log = logging.getLogger("clear.evaluate")
+
+HELD_OUT_SUITES = ("longest6", "bench2drive")  # the train suite is what finetune drove: never evaluated on
+PROTOCOL = "leaderboard"
+
+OnResult = Callable[[EpisodeResult, int, int], None]  # (result, jobs done, jobs in all) of one runner
+
+
+class EpisodeProgress:
+    """Episodes done / total over the whole evaluation, with an ETA, logged about 50 times."""
+
+    def __init__(self, total: int):
+        self.total, self.done, self.started = total, 0, time.monotonic()
+
+    def callback(self, label: str) -> OnResult:
+        def on_result(result: EpisodeResult, done: int, total: int) -> None:
+            self.done += 1
+            if self.done == self.total or self.done % max(1, self.total // 50) == 0:
+                elapsed = time.monotonic() - self.started
+                eta = elapsed / self.done * (self.total - self.done)
+                log.info(
+                    "evaluate: %d/%d episodes (%s %s: %d/%d routes x seeds), %.0f s elapsed, ETA %.0f s",
+                    self.done,
+                    self.total,
+                    label,
+                    result.suite,
+                    done,
+                    total,
+                    elapsed,
+                    eta,
+                )
+
+        return on_result
+
+
+def drive_suite(
+    label: str,
+    loaded: LoadedPolicy,
+    suite: str,
+    jobs: Sequence[EpisodeJob],
+    simulators: SimPoolConfig,
+    simulator_resource: str,
+    collection: CollectionConfig,
+    on_result: OnResult,
+) -> tuple[list[EpisodeResult], list[str]]:
+    """(the episodes of ``jobs`` driven by ``loaded`` on ``suite``, the pool's placement: where they ran)."""
+    env = replace(loaded.env_config, suite=suite, protocol=PROTOCOL)
+    pool = build_pool(simulators, DriveEnvFactory(env), simulator_resource)
+    try:
+        placement = pool.placement()  # provenance: where the episodes were driven
+        runner = EpisodeRunner(
+            pool,
+            loaded.policy,
+            deterministic=True,
+            policy_name=label,
+            on_result=on_result,
+            collection=collection,
+        )
+        return runner.run(list(jobs)), placement
+    finally:
+        pool.close()
