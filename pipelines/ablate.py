@@ -41,96 +41,41 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, ClassVar
 
-from mlflow.exceptions import MlflowException
-
-from clear.atomic import write_json_atomic, write_text_atomic
+from clear.atomic import write_json_atomic
 from clear.cluster import connect, shutdown
 from clear.config import ConfigError, parse_stage_command, stage_main, to_dict, validate_section
-from clear.eval import reproduction
 from clear.eval.ablation import (
     ABLATION_METRICS,
     ArmRun,
-    ablation_markdown,
-    arm_differences,
     arm_rows,
     plot_ablation,
 )
+from clear.eval.ablation_arms import AblationConfig, Arm, arms_of, check_reproduce, run_order
+from clear.eval.ablation_report import (
+    TITLES,
+    pretrain_validation,
+    reference_arm_runs,
+    report_ablation,
+    report_reproduction,
+    utc_timestamp,
+)
 from clear.eval.policies import EXPERT
-from clear.eval.tables import write_csv_rows
-from clear.models.acting import ACTION_SPACES
-from clear.rollout.episode_result import EpisodeResult, read_csv
+from clear.rollout.episode_result import read_csv
 from clear.runs.identity import stage_identity
-from clear.runs.job_paths import check_job_paths
 from clear.runs.recipe import run_stage
 from clear.runs.stages import StageOptions, StageRun
 from clear.runs.store import scrub
 from clear.runs.tracking import PARENT_TAG, Tracker, probe_tracking
-from pipelines.evaluate import LABEL_PATTERN, EvaluateRecipe, read_summary
+from pipelines.evaluate import EvaluateRecipe, read_summary
 from pipelines.finetune import FinetuneRecipe
 from pipelines.full import STAGES, FullConfig, add_force_argument, check_forced, run_stage_list, set_key
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "ablate.yaml"
 ABLATIONS = ("action_space", "scaling", "reproduce")
-TITLES = {"action_space": "RL action space", "scaling": "Effect of scaling", "reproduce": "Reproduction"}
 REPO_ROOT = Path(__file__).resolve().parents[1]
-REPRODUCE_WAYPOINT, REPRODUCE_CONTROL = "waypoint", "control"  # finding 2's two action spaces
-
-
-@dataclass
-class LadderPoint:
-    """One point of the scaling ladder: its name (the paper's budget it stands for) and local budget."""
-
-    name: str = "10M"
-    total_samples: int = 2048
-    total_batch: int = 256
-    minibatch: int = 64
-
-
-def _default_ladder() -> list[LadderPoint]:
-    # The paper's 10M / 40M / 100M points (batch 1024 / 4096 / 16384 total) at 1 : 4 : 10 locally; the batch
-    # grows less than the budget so the small point still gets enough PPO updates (8 / 16 / 20 here).
-    return [
-        LadderPoint("10M", 2048, 256, 64),
-        LadderPoint("40M", 8192, 512, 128),
-        LadderPoint("100M", 20480, 1024, 256),
-    ]
-
-
-@dataclass
-class AblationConfig:
-    seeds: int = 2  # training seeds per arm (finetune.seed = 0 .. seeds-1)
-    scale: float = 1.0  # multiplies every arm's sample budget (finetune.total_samples / each ladder point)
-    action_spaces: list[str] = field(default_factory=lambda: ["waypoint", "control"])
-    ladder: list[LadderPoint] = field(default_factory=_default_ladder)
-    references: bool = True  # evaluate the IL row and the expert beside the arms
-
-    def validate(self) -> None:
-        if self.seeds < 1:
-            raise ConfigError(f"config key 'seeds': must be >= 1, got {self.seeds}")
-        if not self.scale > 0:
-            raise ConfigError(f"config key 'scale': must be > 0, got {self.scale}")
-        if len(self.action_spaces) < 2 or len(set(self.action_spaces)) != len(self.action_spaces):
-            raise ConfigError(
-                f"config key 'action_spaces': needs >= 2 distinct action spaces, got {self.action_spaces}"
-            )
-        for space in self.action_spaces:
-            if space not in ACTION_SPACES:
-                raise ConfigError(f"config key 'action_spaces': {space!r} is not one of {', '.join(ACTION_SPACES)}")
-        names = [p.name for p in self.ladder]
-        if len(self.ladder) < 2 or len(set(names)) != len(names):
-            raise ConfigError(f"config key 'ladder': needs >= 2 points with distinct names, got {names}")
-        for i, point in enumerate(self.ladder):
-            if not LABEL_PATTERN.match(point.name):  # the name labels the arm's evaluate row and metrics
-                raise ConfigError(
-                    f"config key 'ladder.{i}.name': {point.name!r} may hold letters, digits, '_', '.', '-'"
-                )
-            for key in ("total_samples", "total_batch", "minibatch"):
-                if getattr(point, key) < 1:
-                    raise ConfigError(f"config key 'ladder.{i}.{key}': must be >= 1, got {getattr(point, key)}")
 
 
 @dataclass
@@ -143,7 +88,7 @@ class ReproductionConfig:
         # Not resolved here: only reproduce writes there, and check_reproduce refuses a relative path in a
         # Ray job first (the other ablations must not be refused for a folder they never write).
         if not str(self.out_dir).strip():
-            raise ConfigError("config key 'out_dir': must be a non-empty path")
+            raise ConfigError(f"config key 'out_dir': must be a non-empty path, got {self.out_dir!r}")
 
 
 @dataclass
@@ -159,97 +104,6 @@ class AblateConfig(FullConfig):
         super().validate()
         validate_section("ablation", self.ablation)
         validate_section("reproduction", self.reproduction)
-
-
-@dataclass(frozen=True)
-class Arm:
-    """One arm: the finetune keys it sets and the columns the table shows for it."""
-
-    name: str
-    finetune: Mapping[str, Any]  # dotted finetune key -> value
-    columns: Mapping[str, Any]
-
-
-def _budget(samples: int, scale: float, batch: int) -> int:
-    return max(batch, int(round(samples * scale)))  # at least one PPO update
-
-
-def _ladder_arm(point: LadderPoint, scale: float, extra: Mapping[str, Any] | None = None) -> Arm:
-    samples = _budget(point.total_samples, scale, point.total_batch)
-    keys = {"total_samples": samples, "ppo.total_batch": point.total_batch, "ppo.minibatch": point.minibatch}
-    columns = {
-        "samples": samples,
-        "batch": f"{point.total_batch}/{point.minibatch}",
-        "updates": math.ceil(samples / point.total_batch),
-    }
-    return Arm(point.name, {**(extra or {}), **keys}, columns)
-
-
-def arms_of(ablation: str, config: AblateConfig) -> list[Arm]:
-    cfg = config.ablation
-    if ablation == "reproduce":
-        # The ladder in the waypoint action space (named as ``scaling`` names it, so a ladder point is the
-        # same finetune and evaluate identity under either command), then control at the top point's
-        # budget and batch: the top point's keys with only the action space changed.
-        ladder = [_ladder_arm(p, cfg.scale, {"policy.action_space": REPRODUCE_WAYPOINT}) for p in cfg.ladder]
-        top = max(ladder, key=lambda a: a.columns["samples"])
-        control = {**top.finetune, "policy.action_space": REPRODUCE_CONTROL}
-        return [*ladder, Arm(REPRODUCE_CONTROL, control, dict(top.columns))]
-    if ablation == "action_space":
-        samples = _budget(config.finetune.total_samples, cfg.scale, config.finetune.ppo.total_batch)
-        updates = math.ceil(samples / config.finetune.ppo.total_batch)
-        return [
-            Arm(
-                space,
-                {"policy.action_space": space, "total_samples": samples},
-                {"samples": samples, "updates": updates},
-            )
-            for space in cfg.action_spaces
-        ]
-    return [_ladder_arm(point, cfg.scale) for point in cfg.ladder]
-
-
-def baseline_arm(ablation: str, arms: list[Arm]) -> str:
-    """The arm every other is compared with: direct control (is waypoint ahead?), or the smallest budget."""
-    return "control" if ablation == "action_space" and "control" in [a.name for a in arms] else arms[0].name
-
-
-def ladder_and_control(arms: Sequence[Arm]) -> tuple[list[Arm], Arm]:
-    """``reproduce``'s arms split: the ladder points in budget order, and the control arm."""
-    ladder = sorted((a for a in arms if a.name != REPRODUCE_CONTROL), key=lambda a: a.columns["samples"])
-    return ladder, next(a for a in arms if a.name == REPRODUCE_CONTROL)
-
-
-def run_order(ablation: str, arms: Sequence[Arm]) -> list[Arm]:
-    """The order the arms train and drive in. ``reproduce``: the top ladder point and control first, then
-    the smaller points by budget, largest first. The two findings that need the top budget (CLEAR vs IL,
-    waypoint vs control) have their runs first; an interrupted reproduction re-run resumes from the cache."""
-    if ablation != "reproduce":
-        return list(arms)
-    ladder, control = ladder_and_control(arms)
-    return [ladder[-1], control, *reversed(ladder[:-1])]
-
-
-def check_reproduce(config: AblateConfig, arms: Sequence[Arm]) -> None:
-    """What ``reproduce`` needs beyond a valid config, refused before any work (errors name the key)."""
-    # In a Ray job a relative results folder would land in Ray's temporary copy of the working dir.
-    check_job_paths({"reproduction.out_dir": config.reproduction.out_dir}, config.tracking.tracking_uri)
-    if not config.ablation.references:
-        raise ConfigError("config key 'ablation.references': reproduce needs the IL and expert rows (set it true)")
-    missing = [s for s in (reproduction.PRIMARY, reproduction.SECONDARY) if s not in config.evaluate.suites]
-    if missing:
-        raise ConfigError(
-            f"config key 'evaluate.suites': reproduce judges its findings on {reproduction.PRIMARY} and "
-            f"{reproduction.SECONDARY}; {', '.join(missing)} missing from {list(config.evaluate.suites)}"
-        )
-    names = [p.name for p in config.ablation.ladder]
-    if REPRODUCE_CONTROL in names:
-        raise ConfigError(f"config key 'ablation.ladder': {REPRODUCE_CONTROL!r} names reproduce's control arm")
-    samples = [a.columns["samples"] for a in arms if a.name != REPRODUCE_CONTROL]
-    if len(set(samples)) != len(samples):
-        raise ConfigError(
-            f"config key 'ablation.ladder': reproduce needs distinct budgets (after ablation.scale), got {samples}"
-        )
 
 
 def arm_finetune_config(config: AblateConfig, arm: Arm, seed: int, pretrain_checkpoint: str) -> Any:
@@ -357,7 +211,7 @@ def run_ablation(
             files, extra_metrics, report = report_reproduction(config, arms, runs, reference_runs, provenance, folder)
             summary["reproduction"] = report
         else:
-            files, extra_metrics, differences = _report_ablation(ablation, config, arms, runs, rows, folder)
+            files, extra_metrics, differences = report_ablation(ablation, config, arms, runs, rows, folder)
             summary["differences"] = differences
         files["plot_png"] = plot_ablation(rows, runs, folder / "plots" / "ablation.png", TITLES[ablation])
         metrics = {
@@ -382,111 +236,6 @@ def run_ablation(
         if owns_ray:
             shutdown()
     return summary
-
-
-def _report_ablation(
-    ablation: str,
-    config: AblateConfig,
-    arms: Sequence[Arm],
-    runs: Sequence[ArmRun],
-    rows: Sequence[Mapping[str, Any]],
-    folder: Path,
-) -> tuple[dict[str, Path], dict[str, float], list[dict[str, Any]]]:
-    """``action_space`` / ``scaling``: the arms' table and their differences from the baseline arm."""
-    differences = arm_differences(runs, baseline_arm(ablation, list(arms)), list(config.evaluate.suites))
-    title = f"{TITLES[ablation]} ({config.ablation.seeds} training seeds per arm)"
-    columns = list(arms[0].columns)
-    files = {
-        "table_md": write_text_atomic(
-            folder / "tables" / "ablation.md", ablation_markdown(title, rows, differences, columns)
-        ),
-        "table_csv": write_csv_rows(folder / "tables" / "ablation.csv", rows),
-        "differences_csv": write_csv_rows(folder / "tables" / "ablation_differences.csv", differences),
-    }
-    return files, {}, differences
-
-
-def report_reproduction(
-    config: AblateConfig,
-    arms: Sequence[Arm],
-    runs: Sequence[ArmRun],
-    references: Mapping[str, ArmRun],
-    provenance: dict[str, Any],
-    folder: Path,
-) -> tuple[dict[str, Path], dict[str, float], dict[str, Any]]:
-    """``reproduce``: the three findings from the shared runs, written to the parent's folder and out_dir."""
-    suites = list(config.evaluate.suites)
-    ladder, control = ladder_and_control(arms)
-    top = ladder[-1]
-
-    def group(arm: Arm, label: str) -> tuple[str, list[ArmRun]]:
-        return label, [r for r in runs if r.arm == arm.name]
-
-    il, expert = references["IL"], references["expert"]
-    findings = [
-        reproduction.clear_vs_il(group(top, f"CLEAR-{top.name}"), il, expert, suites),
-        reproduction.action_space(
-            group(top, f"{REPRODUCE_WAYPOINT}-{top.name}"),
-            group(control, f"{REPRODUCE_CONTROL}-{top.name}"),
-            expert,
-            suites,
-        ),
-        reproduction.scaling([group(a, f"{REPRODUCE_WAYPOINT}-{a.name}") for a in ladder], il, expert, suites),
-    ]
-    finished = time.time()
-    provenance.update(
-        finished=_timestamp(finished),
-        wall_time_s=round(finished - provenance.pop("started_unix"), 1),
-        training_seeds=list(range(config.ablation.seeds)),
-        evaluate={key: to_dict(config.evaluate)[key] for key in ("suites", "route_limit", "seeds", "seed", "protocol")},
-        arms={a.name: {"finetune": dict(a.finetune), **a.columns} for a in arms},
-        protocol_checks=reproduction.protocol_checks(config.ablation.seeds, suites),
-    )
-    record = reproduction.reproduction_record(findings, provenance)
-    markdown = reproduction.reproduction_markdown(record)
-    files = {
-        "reproduction_md": write_text_atomic(folder / "tables" / "reproduction.md", markdown),
-        "reproduction_json": write_json_atomic(folder / "tables" / "reproduction.json", record),
-    }
-    out = Path(config.reproduction.out_dir).resolve()  # outside the parent's folder: not in its complete marker
-    write_text_atomic(out / "reproduction.md", markdown)
-    write_json_atomic(out / "reproduction.json", record)
-    metrics = {f"reproduction/{f.key}/holds": float(f.holds) for f in findings}
-    report = {
-        "holds": {f.key: f.holds for f in findings},
-        "out_md": str(out / "reproduction.md"),
-        "out_json": str(out / "reproduction.json"),
-    }
-    return files, metrics, report
-
-
-def reference_arm_runs(results: Sequence[EpisodeResult], labels: Sequence[str]) -> dict[str, ArmRun]:
-    """The reference evaluation's episodes as one ``ArmRun`` per row (no training seed: seed 0 stands in)."""
-    runs = {label: ArmRun(label, 0, tuple(r for r in results if r.policy == label)) for label in labels}
-    empty = [label for label, run in runs.items() if not run.results]
-    if empty:
-        raise ValueError(f"the reference evaluation's results hold no episodes of {empty}")
-    return runs
-
-
-def pretrain_validation(tracker: Tracker, pretrain_run_id: str, ref_summary: Mapping[str, Any]) -> dict[str, Any]:
-    """The pretrained VLA's open-loop numbers where they can be read: the pretrain run's last ``val_l2_*``
-    / ``val_collision_rate*`` metrics on MLflow, and the reference evaluate's open-loop IL row."""
-    found: dict[str, Any] = {}
-    try:
-        logged = tracker.client.get_run(pretrain_run_id).data.metrics
-        found["pretrain_run"] = {
-            k: v for k, v in sorted(logged.items()) if k.startswith(("val_l2", "val_collision_rate"))
-        }
-    except MlflowException as error:  # a store that lost the run: the record says so instead of failing
-        found["pretrain_run"] = f"not reachable ({type(error).__name__})"
-    if ref_summary.get("open_loop", {}).get("IL"):
-        found["evaluate_open_loop_IL"] = ref_summary["open_loop"]["IL"]
-    return found
-
-
-def _timestamp(unix: float) -> str:
-    return datetime.fromtimestamp(unix, tz=timezone.utc).isoformat(timespec="seconds")
 
 
 def git_commit(root: Path = REPO_ROOT) -> str:
@@ -516,7 +265,7 @@ def command_provenance(argv: Sequence[str] | None) -> dict[str, Any]:
     return {
         "command": shlex.join(["python", script, *args]),
         "commit": git_commit(),
-        "started": _timestamp(started),
+        "started": utc_timestamp(started),
         "started_unix": started,
     }
 

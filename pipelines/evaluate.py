@@ -9,14 +9,12 @@ sim-tagged actors, or "local", in this process); one pool per (policy, suite), s
 one suite in one action space. A job's reset seed is ``derive_seed(seed, seed_index, route_id)``, so every
 policy meets the same traffic on the same route and seed, which the paired comparison relies on.
 
-Aggregation is ``clear.eval.aggregate`` (routes are the unit: each route's seed mean): DS with its 95 %
-percentile-bootstrap CI over routes, SR, RC, efficiency, comfort, infractions per km, Bench2Drive's
-multi-ability success; and every policy minus the ``baseline`` row (IL) with the paired bootstrap CI over
-routes. Open loop (Table 3's layout): L2 at 1/2/3 s and the collision rate of each VLA's speed waypoints
-on the prep dataset's held-out ``val`` split. Figures: DS bars with CIs per suite, the finetune run's
-learning curve read back from MLflow (``finetune_run_id``), and one video per ``video.routes`` entry with
-the VLA plan and the residual-corrected waypoints (``clear.eval.qualitative``, driven through the same
-runner on an in-process pool of one env).
+The numbers, tables and plots are ``clear.eval.report``'s (routes are the unit; every policy minus the
+``baseline`` row with the paired bootstrap CI over routes). Open loop (Table 3's layout): L2 at 1/2/3 s and
+the collision rate of each VLA's speed waypoints on the prep dataset's held-out ``val`` split
+(``clear.eval.open_loop``). The finetune run's learning curve is read back from MLflow
+(``finetune_run_id``); one video per ``video.routes`` entry shows the VLA plan and the residual-corrected
+waypoints (``clear.eval.videos``).
 
 Everything lands atomically under ``<runs_root>/evaluate/<identity>/`` (``clear.runs.stages``: a
 rerun of the same policies and settings reuses it) and in the stage's MLflow run; the closed-loop Markdown
@@ -29,7 +27,6 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 import sys
 import tempfile
 from dataclasses import dataclass, field
@@ -40,6 +37,7 @@ from clear.cluster import ClusterConfig, connect, shutdown
 from clear.config import (
     ConfigError,
     StageInputError,
+    check,
     config_hash,
     config_section,
     parse_stage_command,
@@ -49,10 +47,12 @@ from clear.config import (
 from clear.envs import route_count
 from clear.envs.drive_env import DriveEnvConfig
 from clear.eval.closed_loop import HELD_OUT_SUITES, PROTOCOL, EpisodeProgress, drive_suite
-from clear.eval.open_loop import OpenLoopConfig, check_open_loop_dataset, vla_open_loop
+from clear.eval.open_loop import OpenLoopConfig, check_open_loop_dataset, dataset_open_loop
 from clear.eval.policies import EXPERT, MODES, LoadedPolicy, check_source, load_acting_policy
 from clear.eval.report import (
+    LABEL_PATTERN,
     baseline_differences,
+    check_finetune_run,
     closed_loop_summaries,
     learning_curve,
     log_report,
@@ -77,7 +77,6 @@ from clear.runs.tracking import Tracker, TrackingConfig, probe_tracking, resolve
 log = logging.getLogger("clear.evaluate")
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "evaluate.yaml"
-LABEL_PATTERN = re.compile(r"^[A-Za-z0-9_.-]+$")  # labels name MLflow metrics and files
 
 
 @dataclass
@@ -146,25 +145,25 @@ class EvaluateConfig:
                 raise ConfigError(
                     f"config key 'suites': {suite!r} is not a held-out suite ({', '.join(HELD_OUT_SUITES)})"
                 )
-        if self.seeds < 1:
-            raise ConfigError(f"config key 'seeds': must be >= 1, got {self.seeds}")
-        if self.seed < 0:
-            raise ConfigError(f"config key 'seed': must be >= 0, got {self.seed}")
-        if self.route_limit is not None and self.route_limit < 1:
-            raise ConfigError(f"config key 'route_limit': must be >= 1 or null, got {self.route_limit}")
+        check(self, "seeds", ge=1)
+        check(self, "seed", ge=0)
+        if self.route_limit is not None:  # null: every route
+            check(self, "route_limit", ge=1)
         if self.protocol != PROTOCOL:
             raise ConfigError(
                 f"config key 'protocol': evaluation follows the {PROTOCOL!r} protocol (CARLA LB2.0 rules), "
                 f"got {self.protocol!r}; training episodes use 'train'"
             )
-        if not self.il_speed_horizon_s > 0:
-            raise ConfigError(f"config key 'il_speed_horizon_s': must be > 0, got {self.il_speed_horizon_s}")
+        check(self, "il_speed_horizon_s", gt=0)
         if not self.learning_curve_metric.strip():
-            raise ConfigError("config key 'learning_curve_metric': must name a metric of the finetune run")
+            raise ConfigError(
+                f"config key 'learning_curve_metric': must name a metric of the finetune run, "
+                f"got {self.learning_curve_metric!r}"
+            )
         if self.env.route_id is not None:
             raise ConfigError(
                 "config key 'env.route_id': evaluation drives the routes of each suite itself; leave it null "
-                "(route_limit shortens a suite)"
+                f"(route_limit shortens a suite), got {self.env.route_id}"
             )
         self.env.protocol = self.protocol
         if self.env.backend == "carla":
@@ -176,7 +175,8 @@ class EvaluateConfig:
         validate_section("collection", self.collection)
         if self.simulators.autoreset:
             raise ConfigError(
-                "config key 'simulators.autoreset': the episode runner drives one job per reset; must be false"
+                "config key 'simulators.autoreset': the episode runner drives one job per reset; must be false, "
+                f"got {self.simulators.autoreset}"
             )
         validate_section("open_loop", self.open_loop)
         validate_section("video", self.video, self.seeds)
@@ -266,7 +266,7 @@ class EvaluateRecipe:
             self.manifest = check_open_loop_dataset(cfg.open_loop, vlas)
         probe_tracking(cfg.tracking)  # an unreachable tracking server fails here, before any work
         if cfg.finetune_run_id is not None:
-            self._check_finetune_run()
+            check_finetune_run(self.tracker, cfg.finetune_run_id, cfg.learning_curve_metric)
         self.identity = stage_identity("evaluate", cfg, self._input_hashes())
         return self.identity
 
@@ -283,27 +283,6 @@ class EvaluateRecipe:
             shards = sorted((e["file"], e["rows"], e["sha256"]) for e in self.manifest["shards"] if e["split"] == split)
             inputs["open_loop_dataset"] = hash_payload({"config_hash": self.manifest["config_hash"], "shards": shards})
         return inputs
-
-    def _check_finetune_run(self) -> None:
-        from mlflow.exceptions import MlflowException
-
-        cfg = self.config
-        try:
-            self.tracker.client.get_run(str(cfg.finetune_run_id))
-        except MlflowException:
-            raise StageInputError(
-                f"finetune_run_id: no MLflow run {cfg.finetune_run_id!r} at {self.tracker.uri}; give the finetune "
-                "stage's run id (its summary line prints it) or null"
-            ) from None
-        if not self._learning_curve():  # e.g. a run so short that no training episode ended: no curve to draw
-            log.warning(
-                "evaluate: finetune run %s has no metric %r: no learning curve (learning_curve_metric names it)",
-                cfg.finetune_run_id,
-                cfg.learning_curve_metric,
-            )
-
-    def _learning_curve(self) -> list[tuple[float, float]]:
-        return learning_curve(self.tracker, str(self.config.finetune_run_id), self.config.learning_curve_metric)
 
     def tags(self) -> dict[str, str]:
         cfg = self.config
@@ -363,20 +342,9 @@ class EvaluateRecipe:
         ]
 
     def _open_loop(self, loaded: LoadedPolicy) -> dict[str, float]:
-        from clear.data.shards import iter_samples
-        from pipelines.pretrain import sample_observation
-
-        cfg = self.config.open_loop
-        assert self.manifest is not None
-        logged = [float(h) for h in self.manifest["open_loop_horizons_s"]]
-        columns = [logged.index(h) for h in cfg.horizons]
-        samples = (  # streamed; the shards were verified in validate
-            (sample_observation(s), s.speed_waypoints, s.vehicles_future[:, columns])
-            for s in iter_samples(cfg.data_dir, cfg.split, self.manifest, verify=False)
-        )
         vla = loaded.policy
-        assert isinstance(vla, FrozenVLAPolicy)  # has_vla: the IL plan or a finetuned policy
-        return vla_open_loop(vla.vla, vla.tokenizer, samples, cfg.horizons, cfg.batch_size)
+        assert isinstance(vla, FrozenVLAPolicy) and self.manifest is not None  # has_vla: the IL plan or a finetuned one
+        return dataset_open_loop(vla.vla, vla.tokenizer, self.config.open_loop, self.manifest)
 
     def _report(self, open_loop: dict[str, dict[str, float]], videos: list[Path]) -> None:
         cfg = self.config
@@ -386,7 +354,11 @@ class EvaluateRecipe:
         summaries = closed_loop_summaries(self.results, list(cfg.policies), cfg.suites)
         differences = baseline_differences(self.results, list(cfg.policies), cfg.suites, cfg.baseline)
         files = write_tables(folder, self.results, modes, summaries, differences, open_loop, cfg.open_loop.horizons)
-        curve = self._learning_curve() if cfg.finetune_run_id is not None else []
+        curve = (
+            []
+            if cfg.finetune_run_id is None
+            else learning_curve(self.tracker, cfg.finetune_run_id, cfg.learning_curve_metric)
+        )
         files.update(write_plots(folder, summaries, curve, cfg.learning_curve_metric, cfg.finetune_run_id))
         files.update({f"video_{video.stem}": video for video in videos})
         write_summary(folder, files, self.tracker.run_id, modes, summaries, differences, open_loop)

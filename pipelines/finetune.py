@@ -39,7 +39,7 @@ import torch
 
 from clear.cluster import ClusterConfig, connect, shutdown
 from clear.cluster.learner_group import check_retention, export_checkpoint_file, fit_learner_group
-from clear.config import ConfigError, config_hash, parse_stage_command, stage_main, to_dict, validate_section
+from clear.config import ConfigError, check, config_hash, parse_stage_command, stage_main, to_dict, validate_section
 from clear.envs.drive_env import DriveEnvConfig
 from clear.eval.validation import TERMINATIONS, ValidationConfig
 from clear.models.acting import PolicyConfig
@@ -143,19 +143,11 @@ class FinetuneConfig:
                     f"config key 'scaling_point': {self.scaling_point!r} is not one of {sorted(SCALING_LADDER)}"
                 )
             self.total_samples, self.ppo.total_batch, self.ppo.minibatch = SCALING_LADDER[self.scaling_point]
-        for key in ("total_samples", "num_learners", "checkpoint_every", "rollout_groups", "max_failures"):
-            if getattr(self, key) < (0 if key == "max_failures" else 1):
-                raise ConfigError(
-                    f"config key '{key}': must be >= {0 if key == 'max_failures' else 1}, got {getattr(self, key)}"
-                )
+        check(self, "total_samples", "num_learners", "checkpoint_every", "rollout_groups", ge=1)
+        check(self, "max_failures", ge=0)
         check_retention(self.keep_checkpoints)
-        if self.mlflow_checkpoint_every < 0:
-            raise ConfigError(
-                f"config key 'mlflow_checkpoint_every': must be >= 0 (0: the final policy only), "
-                f"got {self.mlflow_checkpoint_every}"
-            )
-        if not self.cpus_per_learner > 0:
-            raise ConfigError(f"config key 'cpus_per_learner': must be > 0, got {self.cpus_per_learner}")
+        check(self, "mlflow_checkpoint_every", ge=0)  # 0: the final policy only
+        check(self, "cpus_per_learner", gt=0)
         self.policy.validate()  # PolicyConfig names its keys 'policy.<key>' itself
         self.env.action_space = self.policy.action_space  # one switch for the action-space ablation
         validate_section("env", self.env)

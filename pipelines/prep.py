@@ -37,6 +37,7 @@ from clear.atomic import write_text_atomic
 from clear.cluster import ClusterConfig, connect, shutdown
 from clear.config import (
     ConfigError,
+    check,
     config_hash,
     config_section,
     parse_stage_command,
@@ -99,13 +100,9 @@ class PrepConfig:
         return self.task_resource or self.cluster.simulator_resource
 
     def validate(self) -> None:
-        if self.num_routes < 2:
-            raise ConfigError("config key 'num_routes': need at least 2 routes (one per split)")
-        if not 0.0 < self.val_fraction < 1.0:
-            raise ConfigError("config key 'val_fraction': must be in (0, 1)")
-        for key in ("max_steps_per_route", "sample_every", "routes_per_task"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"config key '{key}': must be >= 1")
+        check(self, "num_routes", ge=2)  # one per split
+        check(self, "val_fraction", gt=0, lt=1)
+        check(self, "max_steps_per_route", "sample_every", "routes_per_task", ge=1)
         with config_section("env"):
             self.env = make_env_config(self.env)
         if self.env.backend != "highway":  # a route file holds a fixed number of routes

@@ -32,14 +32,16 @@ from clear.cluster.learner_group import check_retention, export_checkpoint_file,
 from clear.config import (
     ConfigError,
     StageInputError,
+    check,
     config_hash,
     config_section,
     parse_stage_command,
     stage_main,
     validate_section,
 )
-from clear.data.shards import DatasetError, Sample, load_split, load_tokenizer_json, read_manifest, verify_shards
+from clear.data.shards import DatasetError, load_split, load_tokenizer_json, read_manifest, verify_shards
 from clear.envs.open_loop import open_loop_metrics
+from clear.models.il_batches import cosine_with_warmup, make_batch, rank_order
 from clear.models.vla import VLAConfig
 from clear.runs.identity import hash_payload, identity_config, stage_identity
 from clear.runs.job_paths import check_stage_paths, resolve_runs_root
@@ -90,26 +92,15 @@ class PretrainConfig:
     IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("data_dir", "max_failures", "cpus_per_worker", "keep_checkpoints")
 
     def validate(self) -> None:
-        for key in ("epochs", "batch_size", "num_workers"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"config key '{key}': must be >= 1")
-        for key in ("max_failures", "language_weight"):
-            if getattr(self, key) < 0:
-                raise ConfigError(f"config key '{key}': must be >= 0, got {getattr(self, key)}")
+        check(self, "epochs", "batch_size", "num_workers", ge=1)
+        check(self, "max_failures", "language_weight", ge=0)
         check_retention(self.keep_checkpoints)
-        if not self.cpus_per_worker > 0:
-            raise ConfigError(f"config key 'cpus_per_worker': must be > 0, got {self.cpus_per_worker}")
+        check(self, "cpus_per_worker", gt=0)
         validate_section("model", self.model)
         with config_section("optim"):
-            optim = self.optim
-            if not (optim.lr > 0 and optim.grad_clip > 0):
-                key = "lr" if not optim.lr > 0 else "grad_clip"
-                raise ConfigError(f"config key '{key}': must be > 0, got {getattr(optim, key)}")
-            if optim.weight_decay < 0 or optim.warmup_steps < 0:
-                key = "weight_decay" if optim.weight_decay < 0 else "warmup_steps"
-                raise ConfigError(f"config key '{key}': must be >= 0, got {getattr(optim, key)}")
-            if not 0 <= optim.min_lr_ratio <= 1:
-                raise ConfigError(f"config key 'min_lr_ratio': must be in [0, 1], got {optim.min_lr_ratio}")
+            check(self.optim, "lr", "grad_clip", gt=0)
+            check(self.optim, "weight_decay", "warmup_steps", ge=0)
+            check(self.optim, "min_lr_ratio", ge=0, le=1)
         validate_section("cluster", self.cluster)
         validate_section("tracking", self.tracking)
         # Ray Train workers do not run in the driver's working directory: relative paths are
@@ -121,47 +112,7 @@ class PretrainConfig:
         self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
 
 
-# -- data -------------------------------------------------------------------------------------------
-def sample_observation(sample: Sample) -> dict[str, Any]:
-    """A dataset sample in the env's observation format (what the VLA consumes at RL time too)."""
-    return {
-        "image": sample.image,
-        "speed": np.array([sample.speed], dtype=np.float32),
-        "target_points": sample.target_points,
-        "command": sample.command,
-        "speed_limit": np.array([sample.speed_limit], dtype=np.float32),
-        "prompt": sample.prompt,
-    }
-
-
-def language_pair(sample: Sample, index: int) -> tuple[str, str]:
-    """(question, answer): half the samples train commentary (no question), half VQA (SimLingo's mix).
-
-    The question is not appended to the prompt: it goes after the action queries (``vla_inputs``), so
-    the waypoint queries see the same prompt at IL and RL time.
-    """
-    if index % 2 == 0:
-        return "", sample.commentary
-    return sample.question, sample.answer
-
-
-def make_batch(model, tokenizer, samples: list[Sample], indices: list[int]):
-    observations, questions, answers = [], [], []
-    for sample, index in zip(samples, indices, strict=True):
-        question, answer = language_pair(sample, index)
-        observations.append(sample_observation(sample))  # the prompt stays the env's, as at RL time
-        questions.append(question)
-        answers.append(answer)
-    return model.preprocess(
-        observations,
-        tokenizer,
-        answers=answers,
-        questions=questions,
-        path_targets=np.stack([s.path for s in samples]),
-        speed_targets=np.stack([s.speed_waypoints for s in samples]),
-    )
-
-
+# -- the dataset -----------------------------------------------------------------------------------
 def open_dataset(data_dir: str | Path, num_workers: int, expected_config_hash: str | None = None) -> dict[str, Any]:
     """The prep dataset's manifest once everything training reads is checked, or one StageInputError.
 
@@ -206,30 +157,6 @@ def dataset_content_hash(manifest: dict[str, Any]) -> str:
     return hash_payload(
         {"config_hash": manifest["config_hash"], "shards": shards, "tokenizer": manifest["tokenizer"]["sha256"]}
     )
-
-
-def rank_order(num_samples: int, rank: int, world: int, seed: int, epoch: int) -> list[int]:
-    """This rank's sample indices for one epoch, as torch's ``DistributedSampler`` (drop_last=False) picks them.
-
-    One permutation of all samples, the same on every rank (seeded by seed and epoch), padded by wrapping
-    around to a multiple of ``world`` and dealt out round-robin: every rank gets ``ceil(num_samples /
-    world)`` samples, so every rank takes the same number of DDP steps (an uneven split would leave one
-    rank waiting in an all-reduce forever). At most ``world - 1`` samples repeat per epoch.
-    """
-    order = np.random.default_rng([seed, epoch]).permutation(num_samples)
-    per_rank = math.ceil(num_samples / world)
-    padded = np.resize(order, per_rank * world)  # np.resize repeats the array from its start
-    return [int(i) for i in padded[rank::world]]
-
-
-def cosine_with_warmup(optim: OptimConfig, total_steps: int):
-    def factor(step: int) -> float:
-        if step < optim.warmup_steps:
-            return (step + 1) / optim.warmup_steps
-        progress = min(1.0, (step - optim.warmup_steps) / max(1, total_steps - optim.warmup_steps))
-        return optim.min_lr_ratio + (1 - optim.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-
-    return factor
 
 
 # -- the learner worker (runs inside Ray Train) -------------------------------------------------------

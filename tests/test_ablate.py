@@ -1,4 +1,5 @@
-"""pipelines/ablate.py's arms and config checks, and the ablation tables (clear/eval/ablation.py).
+"""pipelines/ablate.py's arms (clear/eval/ablation_arms.py) and config checks, and the ablation tables and
+report (clear/eval/ablation.py, ablation_report.py).
 
 The whole ablation, run as a Ray job against an MLflow server, is tests/test_services.py's one job."""
 
@@ -11,25 +12,12 @@ from dataclasses import replace
 import pytest
 
 from clear.config import ConfigError, load_config, to_dict
-from clear.eval.ablation import ablation_markdown, arm_differences, arm_rows, pooled
+from clear.eval.ablation import ArmRun, ablation_markdown, arm_differences, arm_rows, pooled
+from clear.eval.ablation_arms import arms_of, baseline_arm, check_reproduce, ladder_and_control, run_order
+from clear.eval.ablation_report import reference_arm_runs, report_reproduction
 from clear.eval.aggregate import summarize
 from clear.rollout.episode_result import EpisodeResult
-from pipelines.ablate import (
-    DEFAULT_CONFIG,
-    AblateConfig,
-    ArmRun,
-    arm_finetune_config,
-    arms_of,
-    baseline_arm,
-    check_reproduce,
-    command_provenance,
-    git_commit,
-    ladder_and_control,
-    main,
-    reference_arm_runs,
-    report_reproduction,
-    run_order,
-)
+from pipelines.ablate import DEFAULT_CONFIG, AblateConfig, arm_finetune_config, command_provenance, git_commit, main
 
 
 def _config(*overrides: str) -> AblateConfig:

@@ -33,6 +33,7 @@ from clear.envs.controller import ControllerConfig
 from clear.envs.drive_env import DriveEnvConfig, HighwayBackendConfig
 from clear.envs.labels import LabelConfig
 from clear.envs.reward import RewardConfig
+from clear.eval.ablation_arms import AblationConfig
 from clear.eval.open_loop import OpenLoopConfig
 from clear.eval.validation import ValidationConfig
 from clear.eval.videos import VideoConfig
@@ -44,7 +45,7 @@ from clear.rollout.sim_pool import SimPoolConfig
 from clear.rollout.stepper import CollectionConfig
 from clear.runs.tracking import TrackingConfig
 from pipelines import ablate, evaluate, finetune, full, prep, pretrain, sim_demo
-from pipelines.ablate import AblateConfig, AblationConfig, ReproductionConfig
+from pipelines.ablate import AblateConfig, ReproductionConfig
 from pipelines.evaluate import EvaluateConfig
 from pipelines.finetune import FinetuneConfig
 from pipelines.full import FullConfig

@@ -12,9 +12,9 @@ import torch
 
 from clear.data.shards import Sample
 from clear.models.acting import FrozenVLAPolicy, PolicyConfig, build_actor_critic
+from clear.models.il_batches import make_batch, sample_observation
 from clear.models.policies import FEATURES
 from clear.models.synthetic import synthetic_observation, tiny_random_vla
-from pipelines.pretrain import make_batch, sample_observation
 
 QUESTIONS = ["How far ahead is the next vehicle in the ego lane?", "Which lane is the ego vehicle in?"]
 

@@ -15,10 +15,11 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from clear.config import StageInputError, load_config
+from clear.models.il_batches import rank_order
 from clear.runs.recipe import run_stage
 from pipelines.prep import DEFAULT_CONFIG as PREP_CONFIG
 from pipelines.prep import PrepConfig, PrepRecipe
-from pipelines.pretrain import DEFAULT_CONFIG, PretrainConfig, PretrainRecipe, rank_order
+from pipelines.pretrain import DEFAULT_CONFIG, PretrainConfig, PretrainRecipe
 
 LEARNERS = 2
 PAIR_RESOURCE = "learner_pair"  # a node offering two learner slots (conftest's learner node offers one)

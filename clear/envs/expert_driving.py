@@ -20,11 +20,11 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from clear.envs.controller import world_to_ego
-from clear.envs.drive_env import DriveEnv
 from clear.envs.labels import LabelConfig, clean_label_steps, episode_labels
 from clear.envs.language import commentary, random_vqa
 
 if TYPE_CHECKING:  # annotations only: importing it needs nothing of CARLA, but keep these imports light
+    from clear.envs import DriveEnv
     from clear.envs.carla.env import CarlaDriveEnv
 
 OPEN_LOOP_HORIZONS_S = (1.0, 2.0, 3.0)  # L2 and collision are reported at these horizons

@@ -90,6 +90,21 @@ def check_open_loop_dataset(cfg: OpenLoopConfig, vlas: Mapping[str, tuple[str, M
     return manifest
 
 
+def dataset_open_loop(vla: Any, tokenizer: Any, cfg: OpenLoopConfig, manifest: dict[str, Any]) -> dict[str, float]:
+    """``vla_open_loop`` on the ``cfg.split`` samples of the dataset ``manifest`` describes (already verified),
+    against the logged vehicles at ``cfg.horizons``."""
+    from clear.data.shards import iter_samples
+    from clear.models.il_batches import sample_observation
+
+    logged = [float(h) for h in manifest["open_loop_horizons_s"]]
+    columns = [logged.index(h) for h in cfg.horizons]
+    samples = (  # streamed; the shards were verified before any work
+        (sample_observation(s), s.speed_waypoints, s.vehicles_future[:, columns])
+        for s in iter_samples(cfg.data_dir, cfg.split, manifest, verify=False)
+    )
+    return vla_open_loop(vla, tokenizer, samples, cfg.horizons, cfg.batch_size)
+
+
 def vla_open_loop(
     vla: Any,
     tokenizer: Any,

@@ -8,12 +8,15 @@ multi-ability success; and every policy minus the baseline row (IL) with the pai
 
 from __future__ import annotations
 
+import logging
 import math
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from clear.atomic import write_json_atomic, write_text_atomic
+from clear.config import StageInputError
 from clear.eval.aggregate import bootstrap_ci, paired_difference, route_means, summarize
 from clear.eval.tables import (
     DIFFERENCE_METRICS,
@@ -29,6 +32,9 @@ from clear.eval.tables import (
 from clear.rollout.episode_result import EpisodeResult, write_csv
 from clear.runs.tracking import Tracker
 
+log = logging.getLogger("clear.evaluate")
+
+LABEL_PATTERN = re.compile(r"^[A-Za-z0-9_.-]+$")  # a policy's label names MLflow metrics and files
 Summaries = dict[str, dict[str, dict[str, Any]]]  # label -> suite -> ``summarize`` (plus the DS CI)
 OpenLoop = Mapping[str, Mapping[str, float]]  # label -> open-loop metric -> value
 
@@ -181,6 +187,25 @@ def flat_metrics(prefix: str, summary: Mapping[str, Any]) -> dict[str, float]:
         elif isinstance(value, (int, float)) and not isinstance(value, bool):
             out[f"{prefix}/{key}"] = float(value)
     return out
+
+
+def check_finetune_run(tracker: Tracker, run_id: str, metric: str) -> None:
+    """A ``StageInputError`` unless ``run_id`` is a run of this tracking store; a warning if it lacks ``metric``."""
+    from mlflow.exceptions import MlflowException
+
+    try:
+        tracker.client.get_run(run_id)
+    except MlflowException:
+        raise StageInputError(
+            f"finetune_run_id: no MLflow run {run_id!r} at {tracker.uri}; give the finetune "
+            "stage's run id (its summary line prints it) or null"
+        ) from None
+    if not learning_curve(tracker, run_id, metric):  # e.g. a run so short that no training episode ended
+        log.warning(
+            "evaluate: finetune run %s has no metric %r: no learning curve (learning_curve_metric names it)",
+            run_id,
+            metric,
+        )
 
 
 def learning_curve(tracker: Tracker, run_id: str, metric: str) -> list[tuple[float, float]]:

@@ -45,7 +45,7 @@ class TrackingConfig:
         """Raise ``ConfigError`` naming the first bad key (relative to this config)."""
         for key in ("tracking_uri", "experiment", "artifact_root"):
             if not str(getattr(self, key)).strip():
-                raise ConfigError(f"config key '{key}': must be a non-empty string")
+                raise ConfigError(f"config key '{key}': must be a non-empty string, got {getattr(self, key)!r}")
 
 
 def resolve_tracking_uri(uri: str) -> str:
