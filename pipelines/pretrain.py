@@ -7,10 +7,8 @@ warm-up. Every epoch: validation open-loop metrics (L2 at 1/2/3 s, collision rat
 vehicles), a checkpoint through Ray Train (so a restarted run resumes from it) and the metrics in
 MLflow. The final VLA checkpoint rebuilds its model from the config stored inside it.
 
-The run's identity is its config plus the dataset's content hash: it trains in
-``runs/pretrain/<identity>/`` (Ray Train run ``pretrain-<identity>``), so a changed config or a
-rebuilt dataset starts afresh, a rerun of a finished identity reuses its verified ``vla.pt``, and an
-interrupted one resumes its checkpoint and its MLflow run (``clear/runs/stages.py``).
+Identity: the config plus the dataset's content hash; it trains in ``runs/pretrain/<identity>/`` (Ray
+Train run ``pretrain-<identity>``), reused once ``vla.pt`` verifies, resumed when interrupted (``clear.runs``).
 
     python pipelines/pretrain.py [--config pipelines/configs/pretrain.yaml] [--force] [key=value ...]
 """

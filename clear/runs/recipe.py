@@ -6,10 +6,10 @@ config, an MLflow ``Tracker`` and the steps below. ``run_stage`` drives every st
 
     identity = recipe.validate()                  # every input checked: nothing has started yet
     recipe.stage = StageRun(...)                  # <runs_root>/<name>/<identity>/, locked by open()
-    result = recipe.stage.open(params, recipe.tags())
-    if result is None:                            # no verified earlier result: do the work
+    result = recipe.stage.open(params, recipe.tags())  # a verified earlier result, or None: work to do
+    if result is None:
         recipe.setup(); recipe.run()
-        result = recipe.stage.complete(...)    # the outputs(): complete.json, FINISHED, latest
+        result = recipe.stage.complete(...)       # recipe.outputs(): complete.json, FINISHED, latest
     recipe.stage.close(status); recipe.cleanup()  # always: FINISHED, FAILED, or KILLED (Ctrl-C, re-raised)
 
 and hands back the ``StageResult`` (identity, folder, outputs, MLflow run, reused_from, and the producer
