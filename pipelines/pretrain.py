@@ -7,10 +7,8 @@ warm-up. Every epoch: validation open-loop metrics (L2 at 1/2/3 s, collision rat
 vehicles), a checkpoint through Ray Train (so a restarted run resumes from it) and the metrics in
 MLflow. The final VLA checkpoint rebuilds its model from the config stored inside it.
 
-The run's identity is its config plus the dataset's content hash: it trains in
-``runs/pretrain/<identity>/`` (Ray Train run ``pretrain-<identity>``), so a changed config or a
-rebuilt dataset starts afresh, a rerun of a finished identity reuses its verified ``vla.pt``, and an
-interrupted one resumes its checkpoint and its MLflow run (``clear/runs/stages.py``).
+Identity: the config plus the dataset's content hash; it trains in ``runs/pretrain/<identity>/`` (Ray
+Train run ``pretrain-<identity>``), reused once ``vla.pt`` verifies, resumed when interrupted (``clear.runs``).
 
     python pipelines/pretrain.py [--config pipelines/configs/pretrain.yaml] [--force] [key=value ...]
 """
@@ -32,27 +30,22 @@ from clear.cluster.learner_group import check_retention, export_checkpoint_file,
 from clear.config import (
     ConfigError,
     StageInputError,
+    check,
     config_hash,
     config_section,
     parse_stage_command,
     stage_main,
-    to_dict,
     validate_section,
 )
-from clear.data.shards import DatasetError, Sample, load_split, load_tokenizer_json, read_manifest, verify_shards
+from clear.data.shards import DatasetError, load_split, load_tokenizer_json, read_manifest, verify_shards
 from clear.envs.open_loop import open_loop_metrics
+from clear.models.il_batches import cosine_with_warmup, make_batch, rank_order
 from clear.models.vla_config import VLAConfig
+from clear.runs.identity import hash_payload, identity_config, stage_identity
 from clear.runs.job_paths import check_stage_paths, resolve_runs_root
+from clear.runs.recipe import StageOutputs, add_force_flag, run_stage
 from clear.runs.shared_storage import check_shared_storage
-from clear.runs.stages import (
-    StageOptions,
-    StageResult,
-    StageRun,
-    add_force_flag,
-    hash_payload,
-    identity_config,
-    stage_identity,
-)
+from clear.runs.stages import StageOptions, StageRun
 from clear.runs.store import ensure_local
 from clear.runs.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
 
@@ -97,26 +90,15 @@ class PretrainConfig:
     IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("data_dir", "max_failures", "cpus_per_worker", "keep_checkpoints")
 
     def validate(self) -> None:
-        for key in ("epochs", "batch_size", "num_workers"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"config key '{key}': must be >= 1")
-        for key in ("max_failures", "language_weight"):
-            if getattr(self, key) < 0:
-                raise ConfigError(f"config key '{key}': must be >= 0, got {getattr(self, key)}")
+        check(self, "epochs", "batch_size", "num_workers", ge=1)
+        check(self, "max_failures", "language_weight", ge=0)
         check_retention(self.keep_checkpoints)
-        if not self.cpus_per_worker > 0:
-            raise ConfigError(f"config key 'cpus_per_worker': must be > 0, got {self.cpus_per_worker}")
+        check(self, "cpus_per_worker", gt=0)
         validate_section("model", self.model)
         with config_section("optim"):
-            optim = self.optim
-            if not (optim.lr > 0 and optim.grad_clip > 0):
-                key = "lr" if not optim.lr > 0 else "grad_clip"
-                raise ConfigError(f"config key '{key}': must be > 0, got {getattr(optim, key)}")
-            if optim.weight_decay < 0 or optim.warmup_steps < 0:
-                key = "weight_decay" if optim.weight_decay < 0 else "warmup_steps"
-                raise ConfigError(f"config key '{key}': must be >= 0, got {getattr(optim, key)}")
-            if not 0 <= optim.min_lr_ratio <= 1:
-                raise ConfigError(f"config key 'min_lr_ratio': must be in [0, 1], got {optim.min_lr_ratio}")
+            check(self.optim, "lr", "grad_clip", gt=0)
+            check(self.optim, "weight_decay", "warmup_steps", ge=0)
+            check(self.optim, "min_lr_ratio", ge=0, le=1)
         validate_section("cluster", self.cluster)
         validate_section("tracking", self.tracking)
         # Ray Train workers do not run in the driver's working directory: relative paths are
@@ -128,47 +110,7 @@ class PretrainConfig:
         self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
 
 
-# -- data -------------------------------------------------------------------------------------------
-def sample_observation(sample: Sample) -> dict[str, Any]:
-    """A dataset sample in the env's observation format (what the VLA consumes at RL time too)."""
-    return {
-        "image": sample.image,
-        "speed": np.array([sample.speed], dtype=np.float32),
-        "target_points": sample.target_points,
-        "command": sample.command,
-        "speed_limit": np.array([sample.speed_limit], dtype=np.float32),
-        "prompt": sample.prompt,
-    }
-
-
-def language_pair(sample: Sample, index: int) -> tuple[str, str]:
-    """(question, answer): half the samples train commentary (no question), half VQA (SimLingo's mix).
-
-    The question is not appended to the prompt: it goes after the action queries (``vla_inputs``), so
-    the waypoint queries see the same prompt at IL and RL time.
-    """
-    if index % 2 == 0:
-        return "", sample.commentary
-    return sample.question, sample.answer
-
-
-def make_batch(model, tokenizer, samples: list[Sample], indices: list[int]):
-    observations, questions, answers = [], [], []
-    for sample, index in zip(samples, indices, strict=True):
-        question, answer = language_pair(sample, index)
-        observations.append(sample_observation(sample))  # the prompt stays the env's, as at RL time
-        questions.append(question)
-        answers.append(answer)
-    return model.preprocess(
-        observations,
-        tokenizer,
-        answers=answers,
-        questions=questions,
-        path_targets=np.stack([s.path for s in samples]),
-        speed_targets=np.stack([s.speed_waypoints for s in samples]),
-    )
-
-
+# -- the dataset -----------------------------------------------------------------------------------
 def open_dataset(data_dir: str | Path, num_workers: int, expected_config_hash: str | None = None) -> dict[str, Any]:
     """The prep dataset's manifest once everything training reads is checked, or one StageInputError.
 
@@ -213,30 +155,6 @@ def dataset_content_hash(manifest: dict[str, Any]) -> str:
     return hash_payload(
         {"config_hash": manifest["config_hash"], "shards": shards, "tokenizer": manifest["tokenizer"]["sha256"]}
     )
-
-
-def rank_order(num_samples: int, rank: int, world: int, seed: int, epoch: int) -> list[int]:
-    """This rank's sample indices for one epoch, as torch's ``DistributedSampler`` (drop_last=False) picks them.
-
-    One permutation of all samples, the same on every rank (seeded by seed and epoch), padded by wrapping
-    around to a multiple of ``world`` and dealt out round-robin: every rank gets ``ceil(num_samples /
-    world)`` samples, so every rank takes the same number of DDP steps (an uneven split would leave one
-    rank waiting in an all-reduce forever). At most ``world - 1`` samples repeat per epoch.
-    """
-    order = np.random.default_rng([seed, epoch]).permutation(num_samples)
-    per_rank = math.ceil(num_samples / world)
-    padded = np.resize(order, per_rank * world)  # np.resize repeats the array from its start
-    return [int(i) for i in padded[rank::world]]
-
-
-def cosine_with_warmup(optim: OptimConfig, total_steps: int):
-    def factor(step: int) -> float:
-        if step < optim.warmup_steps:
-            return (step + 1) / optim.warmup_steps
-        progress = min(1.0, (step - optim.warmup_steps) / max(1, total_steps - optim.warmup_steps))
-        return optim.min_lr_ratio + (1 - optim.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-
-    return factor
 
 
 # -- the learner worker (runs inside Ray Train) -------------------------------------------------------
@@ -379,7 +297,9 @@ def train_loop_per_worker(loop_config: dict) -> None:
 
 # -- the driver -------------------------------------------------------------------------------------------
 class PretrainRecipe:
-    """setup -> train -> save_checkpoint -> cleanup (``setup`` may find a verified result: ``cached``)."""
+    """validate -> setup -> run (train) -> outputs (vla.pt) -> cleanup, as ``clear.runs.recipe.run_stage`` drives it."""
+
+    name = "pretrain"
 
     def __init__(self, config: PretrainConfig, options: StageOptions | None = None):
         self.config = config
@@ -389,7 +309,7 @@ class PretrainRecipe:
         self.tracker = Tracker(config.tracking)
         self.identity = ""
         self.stage: StageRun | None = None
-        self.cached: StageResult | None = None
+        self.final: Path | None = None  # vla.pt, once run() exported it
 
     def identify(self) -> str:
         """Check the dataset (before anything starts) and compute this run's identity from it."""
@@ -406,33 +326,22 @@ class PretrainRecipe:
         self.identity = stage_identity("pretrain", self.config, {"dataset": dataset_content_hash(self.manifest)})
         return self.identity
 
-    @property
-    def output(self) -> Path:
-        """This identity's folder (vla.pt, ray_train/)."""
-        assert self.stage is not None, "setup() first"
-        return self.stage.folder
+    def validate(self) -> str:
+        probe_tracking(self.config.tracking)
+        return self.identify()
 
-    @property
-    def result(self) -> StageResult | None:
-        return self.stage.result if self.stage is not None else None
+    def tags(self) -> dict[str, str]:
+        return {
+            "dataset_manifest_hash": self.manifest["config_hash"],
+            "dataset_content_hash": dataset_content_hash(self.manifest),
+            "data_dir": self.config.data_dir,
+            "config_hash": config_hash(identity_config(self.config)),
+        }
 
     def setup(self) -> None:
-        probe_tracking(self.config.tracking)
-        self.identify()  # fails before anything starts
-        self.stage = StageRun(self.config.runs_root, "pretrain", self.identity, self.tracker, self.options)
-        self.cached = self.stage.open(
-            to_dict(self.config),
-            {
-                "dataset_manifest_hash": self.manifest["config_hash"],
-                "dataset_content_hash": dataset_content_hash(self.manifest),
-                "data_dir": self.config.data_dir,
-                "config_hash": config_hash(identity_config(self.config)),
-            },
-        )
-        if self.cached is None:
-            self.owns_ray = connect(self.config.cluster)
-            # Learners on other nodes read the dataset and write checkpoints under the stage folder.
-            check_shared_storage({"runs_root": self.config.runs_root}, self.learner_inputs())
+        self.owns_ray = connect(self.config.cluster)
+        # Learners on other nodes read the dataset and write checkpoints under the stage folder.
+        check_shared_storage({"runs_root": self.config.runs_root}, self.learner_inputs())
 
     def learner_inputs(self) -> dict[str, str]:
         """What every learner reads, by config key: the dataset and the base weights' folder (InternVL3-1B)."""
@@ -444,11 +353,11 @@ class PretrainRecipe:
             inputs["model.pretrained_path"] = str(base)
         return inputs
 
-    def train(self):
+    def run(self) -> None:
         cfg = self.config
         assert self.stage is not None
         storage_path, storage_filesystem = self.stage.train_storage()  # ray_train/: the folder's, or the store's
-        return fit_learner_group(
+        result = fit_learner_group(
             train_loop_per_worker,
             {
                 "config": cfg,
@@ -466,47 +375,24 @@ class PretrainRecipe:
             max_failures=cfg.max_failures,
             keep_checkpoints=cfg.keep_checkpoints,
         )
+        self.final = export_checkpoint_file(result, CHECKPOINT_FILE, self.stage.folder, "pretraining")
+        self.tracker.log_artifact(self.final, artifact_path="checkpoints")
 
-    def save_checkpoint(self, result) -> Path:
-        assert self.stage is not None
-        final = export_checkpoint_file(result, CHECKPOINT_FILE, self.output, "pretraining")
-        self.tracker.log_artifact(final, artifact_path="checkpoints")
-        self.stage.complete({"checkpoint": final})
-        return final
+    def outputs(self) -> StageOutputs:
+        assert self.final is not None
+        return StageOutputs({"checkpoint": self.final})
 
-    def cleanup(self, status: str) -> None:
-        try:
-            if self.stage is not None:
-                self.stage.close(status)
-        finally:
-            if self.owns_ray:
-                shutdown()
-
-
-def run_pretrain(config: PretrainConfig, options: StageOptions | None = None) -> tuple[PretrainRecipe, Path]:
-    """The whole stage (or its verified earlier result); the MLflow run ends FINISHED, FAILED or KILLED."""
-    recipe = PretrainRecipe(config, options)
-    status = "FAILED"
-    try:
-        recipe.setup()
-        if recipe.cached is not None:
-            final = recipe.cached.outputs["checkpoint"]
-        else:
-            final = recipe.save_checkpoint(recipe.train())
-        status = "FINISHED"
-    except KeyboardInterrupt:
-        status = "KILLED"
-        raise
-    finally:
-        recipe.cleanup(status)
-    return recipe, final
+    def cleanup(self) -> None:
+        if self.owns_ray:
+            shutdown()
 
 
 @stage_main
 def main(argv: list[str] | None = None) -> Path:
     config, args = parse_stage_command(PretrainConfig, DEFAULT_CONFIG, __doc__.splitlines()[0], argv, add_force_flag)
-    recipe, final = run_pretrain(config, StageOptions(force=args.force))
-    print(f"pretrain: checkpoint {final} (MLflow run {recipe.tracker.run_id})", file=sys.stderr)
+    result = run_stage(PretrainRecipe(config, StageOptions(force=args.force)))
+    final = result.outputs["checkpoint"]
+    print(f"pretrain: checkpoint {final} (MLflow run {result.mlflow_run_id})", file=sys.stderr)
     return final
 
 
