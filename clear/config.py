@@ -22,6 +22,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
 
+import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -119,10 +120,22 @@ def validate_section(prefix: str, config: Any, *args: Any, **kwargs: Any) -> Non
         config.validate(*args, **kwargs)
 
 
-def describe_config_error(error: OmegaConfBaseException) -> str:
-    key = getattr(error, "full_key", None) or getattr(error, "key", None)
-    message = str(error).splitlines()[0]
+def describe_config_error(error: Exception, key: str | None = None) -> str:
+    """``config key 'k': <the error's first line>``, ``k`` the key omegaconf names, else ``key``."""
+    key = getattr(error, "full_key", None) or getattr(error, "key", None) or key
+    lines = str(error).splitlines()
+    message = lines[0] if lines else type(error).__name__
     return f"config key '{key}': {message}" if key else message
+
+
+def _override_at_fault(merged: Any, overrides: Sequence[str]) -> str | None:
+    """The key of the first override that fails merged onto ``merged`` in turn (None if none does)."""
+    for item in overrides:
+        try:
+            merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([item]))
+        except (OmegaConfBaseException, TypeError, ValueError, yaml.YAMLError):
+            return item.split("=", 1)[0]
+    return None
 
 
 def load_config(schema: type[T], path: str | Path | None = None, overrides: Sequence[str] = ()) -> T:
@@ -138,11 +151,24 @@ def load_config(schema: type[T], path: str | Path | None = None, overrides: Sequ
             if not path.is_file():
                 raise ConfigError(f"config file not found: {path}")
             merged = OmegaConf.merge(merged, OmegaConf.load(path))
-        bad = [item for item in overrides if "=" not in item]
+        bad = [item for item in overrides if "=" not in item or not item.split("=", 1)[0]]
         if bad:
             raise ConfigError(f"override {bad[0]!r} is not of the form key=value")
         if overrides:
-            merged = OmegaConf.merge(merged, OmegaConf.from_dotlist(list(overrides)))
+            try:
+                merged = OmegaConf.merge(merged, OmegaConf.from_dotlist(list(overrides)))
+            except (OmegaConfBaseException, TypeError, ValueError, yaml.YAMLError) as error:
+                # omegaconf may not name the key: a dotted index into a list (suites.0=x) is a TypeError (or a
+                # ValueError, below one set in the same list), a value YAML cannot parse a YAMLError, a value
+                # for a whole section a merge error without a key.
+                key = _override_at_fault(merged, overrides) or ", ".join(o.split("=", 1)[0] for o in overrides)
+                if isinstance(error, (TypeError, ValueError)):
+                    reason = f"config key '{key}': a list is set whole (key=[a, b]), not element by element"
+                elif isinstance(error, yaml.YAMLError):
+                    reason = f"config key '{key}': the value is not valid YAML ({str(error).splitlines()[0]})"
+                else:
+                    reason = describe_config_error(error, key)
+                raise ConfigError(reason) from None
         instance = OmegaConf.to_object(merged)
     except OmegaConfBaseException as error:
         raise ConfigError(describe_config_error(error)) from None
