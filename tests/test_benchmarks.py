@@ -4,6 +4,7 @@ baseline (same work as the policy), scale_sim's latency profile, and quick runs 
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -12,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clear.benchmarking import emit, ideal_rate, json_stdout, machine_info
+from clear.benchmarking import emit, ideal_rate, machine_info
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
@@ -49,7 +50,16 @@ def test_machine_info_and_json_stdout_keep_stdout_to_one_object():
     result = json.loads(done.stdout)
     assert result["value"] == 1 and "machine" in result
     assert "library chatter" in done.stderr and "raylet chatter" in done.stderr
-    assert callable(emit) and callable(json_stdout)
+    assert "chatter" not in done.stdout
+
+
+def test_emit_adds_machine_info_once_and_writes_numpy_and_paths_as_plain_json(capsys, tmp_path):
+    emit({"benchmark": "x", "rate": np.float32(2.5), "counts": np.arange(3), "out": tmp_path})
+    result = json.loads(capsys.readouterr().out)
+    assert result["rate"] == 2.5 and result["counts"] == [0, 1, 2] and result["out"] == str(tmp_path)
+    assert result["machine"]["cpu_count"] >= 1 and result["machine"]["versions"]["numpy"] == np.__version__
+    emit({"benchmark": "y", "machine": {"measured_on": "another"}})  # a result that brings its own is kept
+    assert json.loads(capsys.readouterr().out)["machine"] == {"measured_on": "another"}
 
 
 def test_ideal_rate_is_cores_over_the_core_seconds_of_one_sample():
@@ -93,6 +103,12 @@ def test_scale_sim_carla_profile_has_the_stated_mean_and_tail():
     assert scale_sim.Latency("constant:50").sample(rng) == 0.05
     with pytest.raises(ValueError):
         scale_sim.Latency("gauss:3")
+    # The target a run is judged by: CARLA-like latency needs busy simulators and the ideal rate, fast
+    # steps (<= 50 ms) the rate alone; slower constant steps have no target (None).
+    carla, fast, slow = (argparse.Namespace(latency=spec) for spec in ("carla:300", "constant:20", "constant:80"))
+    assert scale_sim._meets(carla, 0.95, 0.95) is True and scale_sim._meets(carla, 0.94, 1.0) is False
+    assert scale_sim._meets(fast, 0.0, 0.9) is True and scale_sim._meets(fast, 1.0, 0.89) is False
+    assert scale_sim._meets(slow, 1.0, 1.0) is None
 
     env = scale_sim.LatencyEnv(0, scale_sim.OBS_SHAPES["paper"], scale_sim.Latency("constant:0"))
     obs, _ = env.reset(seed=0)
@@ -129,7 +145,7 @@ def test_scale_sim_quick_runs_through_the_pool_with_resets():
         assert run["setup"]["obs_shape_uint8"] == [64, 128, 3] and result["setup"]["latency"]["kind"] == "constant"
         assert 0 < run["rollout_over_ideal"] <= 1.05 and run["ideal_steps_per_s"] > 0
         assert 0 < run["sim_utilization_incl_update"] <= run["sim_utilization_rollout"] <= 1.0
-        assert isinstance(run["meets_target"], bool)  # 20 ms steps: the 0.9-of-ideal target applies
+        assert run["meets_target"] == (run["rollout_over_ideal"] >= 0.9)  # 20 ms steps: the 0.9-of-ideal target
 
 
 def test_scale_sim_runs_a_two_learner_ddp_group():

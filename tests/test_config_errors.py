@@ -215,8 +215,21 @@ def test_stage_main_turns_config_and_input_errors_into_one_line_and_exit_2(capsy
 
 
 @pytest.mark.parametrize("module", [prep, pretrain, finetune, full, sim_demo])
-def test_every_stage_main_is_wrapped(module):
-    assert getattr(module.main, "__wrapped__", None) is not None, f"{module.__name__}.main lacks @stage_main"
+def test_every_stage_main_ends_an_input_error_in_one_line_and_exit_2(module, capsys, monkeypatch):
+    # An input error raised inside main (here by its command-line parsing, the first thing it calls) must
+    # reach the user as stage_main's one line, not as a traceback.
+    def refuse(*args, **kwargs):
+        raise StageInputError("checkpoint /x/vla.pt is missing:\n run pretrain first")
+
+    parsers = [name for name in ("parse_stage_command", "parse_stage_args") if hasattr(module, name)]
+    assert parsers, f"{module.__name__} parses its command line some other way: adapt this test"
+    for name in parsers:
+        monkeypatch.setattr(module, name, refuse)
+    monkeypatch.setattr(sys, "argv", ["stage.py"])
+    with pytest.raises(SystemExit) as exited:
+        module.main([])
+    assert exited.value.code == 2
+    assert capsys.readouterr().err == "stage.py: input error: checkpoint /x/vla.pt is missing: run pretrain first\n"
 
 
 def test_loaders_raise_stage_input_errors_that_name_the_file(tmp_path):

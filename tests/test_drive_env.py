@@ -1,5 +1,7 @@
 """The driving env as gymnasium sees it: API conformance, determinism, spaces, bad input."""
 
+import warnings
+
 import gymnasium
 import numpy as np
 import pytest
@@ -14,7 +16,14 @@ from clear.envs import COMMANDS, make_env
 @pytest.mark.parametrize("action_space", ["waypoint", "control"])
 def test_gymnasium_env_checker_passes(suite, action_space):
     env = gymnasium.make("clear/Drive-v0", suite=suite, action_space=action_space, render_mode="rgb_array")
-    check_env(env.unwrapped, skip_render_check=False)
+    # The checker reports most findings (obs outside the space, wrong dtypes, non-determinism) as warnings:
+    # each one fails the test. One is a design choice: the waypoint space is in metres and m/s (lateral
+    # offsets +-8, a speed 0..35), not the [-1, 1] the checker recommends; the policy maps into it itself.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        if action_space == "waypoint":
+            warnings.filterwarnings("ignore", message=".*symmetric and normalized space", category=UserWarning)
+        check_env(env.unwrapped, skip_render_check=False)
 
 
 def _expert_rollout(seed: int, steps: int = 60):

@@ -376,92 +376,70 @@ def test_pendulum_threshold_rejects_a_broken_ppo(monkeypatch):
     assert history.mean_return(10) < PENDULUM_THRESHOLD - 500, curve
 
 
-# -- against stable-baselines3 ----------------------------------------------------------------------------------
-def test_ppo_update_equals_sb3_train_on_the_same_rollout_and_weights():
-    """SB3's PPO.train() and ppo_update from the same weights on SB3's first rollout give the same weights.
+# -- against SB3's update, written out -------------------------------------------------------------------------
+def _sb3_style_update(agent, batch, *, epochs, clip, ent_coef, vf_coef_on_mse, max_grad_norm, lr):
+    """stable-baselines3's ``PPO.train()`` on one full-batch minibatch, written out by hand from its source:
+    the Gaussian log-density and entropy from their formulas, advantages normalized by the minibatch's mean
+    and std (+1e-8), the clipped surrogate, the value loss as the plain MSE (no 0.5: SB3's vf_coef weighs
+    twice what CLEAR's does), the entropy bonus, a global grad-norm clip and Adam(eps=1e-5).
+    (benchmarks/ppo_vs_sb3_update.py checks ppo_update against SB3 itself, which the test extra lacks.)"""
+    optimizer = torch.optim.Adam(agent.parameters(), lr=lr, eps=1e-5)
+    clipped = []
+    for _ in range(epochs):
+        mean = agent.actor_mean(batch.obs)
+        log_std = agent.actor_logstd.expand_as(mean)
+        z = (batch.actions - mean) / log_std.exp()
+        logprob = (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum(-1)
+        value = agent.critic(batch.obs).reshape(-1)
+        advantages = (batch.advantages - batch.advantages.mean()) / (batch.advantages.std() + 1e-8)
+        ratio = torch.exp(logprob - batch.logprobs)
+        clipped.append(float(((ratio - 1).abs() > clip).float().mean()))
+        policy_loss = -torch.min(advantages * ratio, advantages * torch.clamp(ratio, 1 - clip, 1 + clip)).mean()
+        loss = policy_loss - ent_coef * entropy.mean() + vf_coef_on_mse * ((batch.returns - value) ** 2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(agent.parameters(), max_grad_norm)
+        optimizer.step()
+    return clipped
 
-    One minibatch (no shuffling to differ), 3 epochs of Adam, no value clip; SB3's value loss has no 0.5,
-    so CLEAR's vf_coef is doubled to match. The same run with vf_coef not doubled must differ.
-    """
-    sb3 = pytest.importorskip("stable_baselines3")
-    from stable_baselines3.common.env_util import make_vec_env
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    snapshot = {}
+def test_ppo_update_equals_sb3s_update_written_out_on_the_same_batch_and_weights():
+    """ppo_update and the written-out SB3 update from the same weights on the same batch give the same
+    weights: one minibatch (no shuffling to differ), 3 epochs of Adam, no value clip, CLEAR's vf_coef
+    doubled to match SB3's. The same run with vf_coef not doubled, or another clip, must differ."""
+    torch.manual_seed(0)
+    start = MLPActorCritic(3, 1, hidden=64)
+    with torch.no_grad():
+        start.actor_logstd.fill_(-0.5)
+    g = torch.Generator().manual_seed(1)
+    obs = torch.randn(256, 3, generator=g)
+    with torch.no_grad():
+        actions, logprobs, _, values = start.get_action_and_value(obs)
+    advantages = torch.randn(256, generator=g)
+    # Old log-probs off the start policy, as after a few updates: ratios leave [0.9, 1.1] from the first epoch.
+    batch = Batch(
+        obs=obs,
+        actions=actions,
+        logprobs=logprobs + 0.2 * torch.randn(256, generator=g),
+        values=values + 0.1 * torch.randn(256, generator=g),
+        advantages=advantages,
+        returns=advantages + values,
+    )
+    hparams = dict(ent_coef=0.01, max_grad_norm=0.5, lr=1e-3)
+    reference = copy.deepcopy(start)
+    clipped = _sb3_style_update(reference, batch, epochs=3, clip=0.1, vf_coef_on_mse=0.5, **hparams)
+    expected = reference.state_dict()
+    moved = max((expected[k] - v).abs().max().item() for k, v in start.state_dict().items())
 
-    class FirstUpdate(sb3.PPO):
-        def train(self):
-            if not snapshot:
-                snapshot.update(
-                    rollout=copy.deepcopy(self.rollout_buffer), before=copy.deepcopy(self.policy.state_dict())
-                )
-                super().train()
-                snapshot["after"] = copy.deepcopy(self.policy.state_dict())
-
-    try:
-        hparams = dict(gamma=0.99, gae_lambda=0.95, ent_coef=0.01, max_grad_norm=0.5)
-        model = FirstUpdate(
-            "MlpPolicy",
-            make_vec_env("Pendulum-v1", n_envs=4, seed=0),
-            n_steps=64,
-            batch_size=256,
-            n_epochs=3,
-            clip_range=0.1,
-            vf_coef=0.5,
-            learning_rate=1e-3,
-            seed=0,
-            device="cpu",
-            policy_kwargs={"net_arch": {"pi": [64, 64], "vf": [64, 64]}, "activation_fn": torch.nn.Tanh},
-            **hparams,
+    def gap(vf_coef, clip=0.1):
+        agent = copy.deepcopy(start)
+        config = PPOConfig(
+            total_batch=256, minibatch=256, epochs=3, clip=clip, vf_coef=vf_coef, clip_value_loss=False, **hparams
         )
-        model.learn(total_timesteps=256)
+        ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5), batch, config)
+        return max((agent.state_dict()[k] - v).abs().max().item() for k, v in expected.items())
 
-        def ours(state):
-            names = {
-                "actor_mean.0": "mlp_extractor.policy_net.0",
-                "actor_mean.2": "mlp_extractor.policy_net.2",
-                "actor_mean.4": "action_net",
-                "critic.0": "mlp_extractor.value_net.0",
-                "critic.2": "mlp_extractor.value_net.2",
-                "critic.4": "value_net",
-            }
-            mapped = {f"{a}.{p}": state[f"{b}.{p}"] for a, b in names.items() for p in ("weight", "bias")}
-            return {**mapped, "actor_logstd": state["log_std"].reshape(1, -1)}
-
-        rollout = snapshot["rollout"]
-
-        def flat(x):
-            return torch.as_tensor(x, dtype=torch.float32).reshape(256, -1).squeeze(-1)
-
-        batch = Batch(
-            obs=flat(rollout.observations),
-            actions=flat(rollout.actions).reshape(256, 1),
-            logprobs=flat(rollout.log_probs),
-            values=flat(rollout.values),
-            advantages=flat(rollout.advantages),
-            returns=flat(rollout.returns),
-        )
-        expected = ours(snapshot["after"])
-        moved = max((expected[k] - v).abs().max().item() for k, v in ours(snapshot["before"]).items())
-
-        def gap(vf_coef):
-            agent = MLPActorCritic(3, 1, hidden=64)
-            agent.load_state_dict(ours(snapshot["before"]))
-            config = PPOConfig(
-                total_batch=256,
-                minibatch=256,
-                epochs=3,
-                clip=0.1,
-                vf_coef=vf_coef,
-                lr=1e-3,
-                clip_value_loss=False,
-                **hparams,
-            )
-            ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5), batch, config)
-            return max((agent.state_dict()[k] - v).abs().max().item() for k, v in expected.items())
-    finally:
-        torch.set_num_threads(threads)
-    assert moved > 1e-3  # SB3's update did move the weights
+    assert moved > 1e-3 and min(clipped) > 0.1  # the update moved the weights, with the clip at work
     assert gap(vf_coef=1.0) < 1e-6
-    assert gap(vf_coef=0.5) > 1e-4  # the comparison can tell a different loss
+    assert gap(vf_coef=0.5) > 1e-4 and gap(vf_coef=1.0, clip=0.3) > 1e-4  # the comparison can tell a different loss

@@ -239,19 +239,23 @@ def test_killed_actor_reports_lost_episodes_and_recovers(ray_cluster, make_pool)
     assert batch.episode_ids.tolist() == [1, 1, 0, 0]
 
 
+def wait_for_restart(pool: SimulatorPool, actor_index: int, old_pid: int) -> None:
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        try:
+            if ray.get(pool.actors[actor_index].pid.remote(), timeout=5) != old_pid:
+                return
+        except ray.exceptions.ActorUnavailableError:  # a call racing the crash
+            time.sleep(0.05)
+    raise AssertionError(f"actor {actor_index} was not restarted within 20 s")
+
+
 def test_actor_restarted_between_steps_is_reported_lost(ray_cluster, make_pool):
     pool = make_pool(max_restarts=2)
     pool.reset(seed=0)
     old_pid = pool.pids()[1]
     os.kill(old_pid, signal.SIGKILL)
-    # Wait until Ray has restarted it, so that the next step reaches the new, never-reset process.
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
-        try:
-            if ray.get(pool.actors[1].pid.remote(), timeout=5) != old_pid:
-                break
-        except ray.exceptions.ActorUnavailableError:  # a call racing the crash
-            time.sleep(0.05)
+    wait_for_restart(pool, 1, old_pid)  # so that the next step reaches the new, never-reset process
     batch = pool.step([0] * 4)
     assert batch.lost.tolist() == [False, False, True, True]
     assert "restarted" in batch.lost_episodes[0].reason
@@ -661,17 +665,6 @@ def test_reset_envs_after_a_crash_supersedes_the_unreported_loss(ray_cluster, ma
     assert batch.episode_ids.tolist() == [2, 1] and batch.prev_episode_ids.tolist() == [2, 0]
     batch = pool.step([1, 1, 1, 1])
     assert steps_of(batch.obs) == [1] * 4 and seeds_of(batch.obs)[2] == 77 and batch.active.all()
-
-
-def wait_for_restart(pool: SimulatorPool, actor_index: int, old_pid: int) -> None:
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
-        try:
-            if ray.get(pool.actors[actor_index].pid.remote(), timeout=5) != old_pid:
-                return
-        except ray.exceptions.ActorUnavailableError:  # a call racing the crash
-            time.sleep(0.05)
-    raise AssertionError(f"actor {actor_index} was not restarted within 20 s")
 
 
 @pytest.mark.parametrize("restarted_first", [False, True])
