@@ -1,13 +1,13 @@
 # Two commands for a fresh machine (see README):
 #   make run   -> set up .venv and run the main job on the embedded local default
-#   make test  -> set up .venv and run the test suite
+#   make test  -> set up .venv and run the test suite (make test-fast: without the service tests)
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 # CPU torch first, pinned, so no multi-GB CUDA build is pulled in as a dependency.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: install chromium postgresql run demo test lint bench clean
+.PHONY: install chromium postgresql run demo test test-fast lint bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,11 @@ postgresql:
 test: install chromium postgresql
 	SDL_VIDEODRIVER=dummy $(PY) -m pytest -q --durations=25 $(ARGS)
 
+# For local work: everything but the tests that start real services (a token-auth Ray head, MLflow
+# servers, PostgreSQL, Chromium, moto's S3). make test and CI run those too.
+test-fast: install
+	SDL_VIDEODRIVER=dummy $(PY) -m pytest -q --durations=25 -m "not service" $(ARGS)
+
 # Lint, format check and type check; .ci/run runs it beside the tests.
 lint: install
 	$(PY) -m ruff check clear pipelines benchmarks tests scripts
@@ -55,6 +60,7 @@ bench: install
 	$(PY) benchmarks/rl_throughput.py
 	$(PY) benchmarks/scale_sim.py
 	$(PY) benchmarks/vs_sb3.py
+	$(PY) benchmarks/ppo_vs_sb3_update.py
 	$(PY) benchmarks/expert_suites.py
 
 clean:

@@ -148,6 +148,7 @@ def test_scale_sim_quick_runs_through_the_pool_with_resets():
         assert run["meets_target"] == (run["rollout_over_ideal"] >= 0.9)  # 20 ms steps: the 0.9-of-ideal target
 
 
+@pytest.mark.slow
 def test_scale_sim_runs_a_two_learner_ddp_group():
     # The DD-PPO path (Ray Train, 2 gloo learners, partial batches all-reduced) that --quick skips: a
     # full-size run once failed here only, after the quick test had passed.

@@ -131,6 +131,7 @@ def prep_run(store: Store):
     return client, run
 
 
+@pytest.mark.service
 def test_a_pipeline_logs_its_run_params_and_artifacts_through_the_server(prep_run, store):
     client, run = prep_run
     assert run.info.status == "FINISHED" and run.data.params["num_routes"] == "2"
@@ -139,6 +140,7 @@ def test_a_pipeline_logs_its_run_params_and_artifacts_through_the_server(prep_ru
     assert any(store.artifacts.rglob("*")), "the shared artifact root is empty"
 
 
+@pytest.mark.service
 def test_the_runs_are_rows_of_postgresql(prep_run, store):
     import psycopg  # the driver SQLAlchemy 2.1 gives the server for postgresql:// URIs
 

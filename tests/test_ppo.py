@@ -359,6 +359,7 @@ def _train_pendulum(seed: int = 0):
     return history, curve
 
 
+@pytest.mark.slow
 def test_ppo_learns_pendulum():
     history, curve = _train_pendulum(seed=0)
     assert len(history.updates) == 32 and history.updates[-1]["global_step"] == 65536
@@ -366,6 +367,7 @@ def test_ppo_learns_pendulum():
     assert history.mean_return(10) >= PENDULUM_THRESHOLD, curve
 
 
+@pytest.mark.slow
 def test_pendulum_threshold_rejects_a_broken_ppo(monkeypatch):
     """The same run with the advantages' sign flipped (a classic bug) must stay below the threshold."""
     import clear.rl.ppo as ppo_module

@@ -85,6 +85,7 @@ def _stage_folder(store: RunsStore, identity: str = "abc123") -> tuple[Path, dic
     return folder, marker
 
 
+@pytest.mark.service  # moto's S3 server
 def test_a_published_folder_is_fetched_on_another_node_file_by_file_verified(runs_uri, tmp_path, monkeypatch):
     monkeypatch.setenv("CLEAR_CACHE_DIR", str(tmp_path / "node-a"))
     here = open_store(runs_uri)
@@ -116,6 +117,7 @@ def test_a_published_folder_is_fetched_on_another_node_file_by_file_verified(run
         there.fetch(other)
 
 
+@pytest.mark.service  # moto's S3 server
 def test_complete_json_goes_last_so_an_interrupted_publish_is_not_complete(runs_uri, tmp_path, monkeypatch):
     monkeypatch.setenv("CLEAR_CACHE_DIR", str(tmp_path / "node-a"))
     store = open_store(runs_uri)
@@ -135,6 +137,7 @@ def test_complete_json_goes_last_so_an_interrupted_publish_is_not_complete(runs_
     assert store.read_marker(folder) is None
 
 
+@pytest.mark.service  # moto's S3 server
 def test_a_stage_run_publishes_is_reused_on_another_node_and_a_rebuild_clears_the_store(
     runs_uri, tmp_path, monkeypatch
 ):
@@ -192,6 +195,7 @@ def test_a_stage_run_publishes_is_reused_on_another_node_and_a_rebuild_clears_th
     assert seen.outputs["result"].read_text() == "43"
 
 
+@pytest.mark.service  # moto's S3 server
 def test_an_attempt_killed_on_one_node_resumes_on_another(runs_uri, tmp_path, monkeypatch):
     tracker = Tracker(TrackingConfig(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}"))
     monkeypatch.setenv("CLEAR_CACHE_DIR", str(tmp_path / "node-a"))
@@ -207,6 +211,7 @@ def test_an_attempt_killed_on_one_node_resumes_on_another(runs_uri, tmp_path, mo
     second.close("KILLED")
 
 
+@pytest.mark.service  # moto's S3 server
 def test_a_store_copy_that_fails_verification_is_rebuilt_not_reused(runs_uri, tmp_path, monkeypatch, capsys):
     tracker = Tracker(TrackingConfig(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}"))
     monkeypatch.setenv("CLEAR_CACHE_DIR", str(tmp_path / "node-a"))
@@ -227,6 +232,7 @@ def test_a_store_copy_that_fails_verification_is_rebuilt_not_reused(runs_uri, tm
     second.close("KILLED")
 
 
+@pytest.mark.service  # moto's S3 server
 def test_ensure_local_fetches_the_stage_folder_holding_a_path(runs_uri, tmp_path, monkeypatch):
     monkeypatch.setenv("CLEAR_CACHE_DIR", str(tmp_path / "node-a"))
     store = open_store(runs_uri)
@@ -266,6 +272,7 @@ def test_redact_hides_credentials_only():
 
 
 # -- the stages on the cluster --------------------------------------------------------------------------------
+@pytest.mark.service  # moto's S3 server
 def test_prep_and_pretrain_on_the_cluster_keep_everything_in_the_store(ray_cluster, runs_uri, tmp_path, monkeypatch):
     """Shards driven on the sim node, the dataset fetched back after the cache is wiped, Ray Train's
     checkpoints written to the store by the learner node, vla.pt published and reused from there."""

@@ -31,6 +31,8 @@ import psutil
 import pytest
 from service_helpers import free_port, stop_group, wait_http  # tests/service_helpers.py
 
+pytestmark = pytest.mark.service  # every test reads the services fixture's Ray head, MLflow server and job
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent  # the venv's `ray`, `mlflow` and `python`
 JOB_TIMEOUT_S = 600
