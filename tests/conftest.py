@@ -1,6 +1,9 @@
-"""Shared test setup: process environment for Ray / pygame, and a small multi-node local Ray cluster.
+"""Shared test setup: process environment for Ray / pygame, a small multi-node local Ray cluster, and the
+session's two shared results: a tiny prep dataset and a tiny finished pipeline, each made once.
 
 The environment variables must be set before anything imports ray or pygame, hence module level here.
+The shared results are read-only: a test that changes or reruns one works on a copy (``copy_to``), so no
+test depends on which ran before it.
 """
 
 from __future__ import annotations
@@ -13,11 +16,18 @@ os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless pygame rendering
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import pytest  # noqa: E402
+from shared_runs import TINY_PIPELINE, TINY_PREP, TinyPipeline, TinyPrep, stage_where  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _free_port() -> int:
@@ -36,6 +46,14 @@ class RayTestCluster:
     head_node_id: str
     sim_node_id: str
     learner_node_id: str
+
+    def alive_actors(self, class_name: str) -> list:
+        """This cluster's live actors of ``class_name``, asked at its own GCS address: an address-less state
+        API call finds the machine's most recent Ray, which may be another test suite's cluster."""
+        from ray.util.state import list_actors
+
+        filters = [("class_name", "=", class_name), ("state", "=", "ALIVE")]
+        return list_actors(address=self.cluster.address, filters=filters)
 
 
 @pytest.fixture(scope="session")
@@ -76,3 +94,32 @@ def ray_cluster() -> Iterator[RayTestCluster]:
     finally:
         ray.shutdown()
         cluster.shutdown()
+
+
+# -- the shared results (tests/shared_runs.py) ------------------------------------------------------------
+@pytest.fixture(scope="session")
+def tiny_prep(ray_cluster, tmp_path_factory) -> TinyPrep:
+    """``TINY_PREP`` made once on the test cluster; read it, or change a ``copy_to`` of it."""
+    from clear.config import load_config
+    from pipelines.prep import DEFAULT_CONFIG, PrepConfig, run_prep
+
+    root = tmp_path_factory.mktemp("tiny_prep")
+    recipe, manifest = run_prep(load_config(PrepConfig, DEFAULT_CONFIG, [*stage_where(root), *TINY_PREP]))
+    return TinyPrep(root, recipe.root, manifest)
+
+
+@pytest.fixture(scope="session")
+def tiny_pipeline(tmp_path_factory) -> TinyPipeline:
+    """``TINY_PIPELINE`` run once as its own process (its own embedded Ray, like ``make run``)."""
+    root = tmp_path_factory.mktemp("tiny_pipeline")
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "pipelines/full.py"), *TINY_PIPELINE],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "RAY_AUTH_MODE": "disabled", "SDL_VIDEODRIVER": "dummy"},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary, _ = json.JSONDecoder().raw_decode(proc.stdout[proc.stdout.index("{") :])
+    return TinyPipeline(root, TINY_PIPELINE, summary, proc.stdout)

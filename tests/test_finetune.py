@@ -263,12 +263,10 @@ def test_rerun_of_the_same_identity_reuses_and_a_changed_one_is_new(smoke_run, v
     assert changed != recipe.identity and same == recipe.identity
 
 
-def _kill_first_simulator_after(delay_s: float, killed: list) -> None:
-    from ray.util.state import list_actors
-
+def _kill_first_simulator_after(cluster, delay_s: float, killed: list) -> None:
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
-        alive = list_actors(filters=[("class_name", "=", "SimulatorHost"), ("state", "=", "ALIVE")])
+        alive = cluster.alive_actors("SimulatorHost")
         if alive:
             time.sleep(delay_s)
             import os
@@ -280,12 +278,13 @@ def _kill_first_simulator_after(delay_s: float, killed: list) -> None:
         time.sleep(0.2)
 
 
+@pytest.mark.slow
 def test_killed_simulator_mid_run_is_survived_with_exact_sample_accounting(
     ray_cluster, vla_checkpoint, tmp_path_factory
 ):
     root = tmp_path_factory.mktemp("finetune_fault")
     killed: list = []
-    killer = threading.Thread(target=_kill_first_simulator_after, args=(3.0, killed), daemon=True)
+    killer = threading.Thread(target=_kill_first_simulator_after, args=(ray_cluster, 3.0, killed), daemon=True)
     killer.start()
     recipe, _, metrics = run_finetune(_config(_overrides(root, vla_checkpoint, total_samples=960)))
     killer.join(timeout=5)
@@ -299,13 +298,7 @@ def test_killed_simulator_mid_run_is_survived_with_exact_sample_accounting(
     assert ray.is_initialized()
 
 
-def _train_workers() -> list:
-    from ray.util.state import list_actors
-
-    return list_actors(filters=[("class_name", "=", "RayTrainWorker"), ("state", "=", "ALIVE")])
-
-
-def _kill_learner_after_first_checkpoint(storage: Path, killed: list, earlier: set) -> None:
+def _kill_learner_after_first_checkpoint(cluster, storage: Path, killed: list, earlier: set) -> None:
     import os
     import signal
 
@@ -313,7 +306,7 @@ def _kill_learner_after_first_checkpoint(storage: Path, killed: list, earlier: s
     while time.monotonic() < deadline:
         if any(p.is_dir() for p in storage.glob("*/checkpoint_*")):
             # Not a worker of an earlier test's run that the state API still lists as alive.
-            alive = [actor for actor in _train_workers() if actor.actor_id not in earlier]
+            alive = [actor for actor in cluster.alive_actors("RayTrainWorker") if actor.actor_id not in earlier]
             if alive:
                 os.kill(alive[0].pid, signal.SIGKILL)
                 killed.append(alive[0].pid)
@@ -327,14 +320,17 @@ def finetune_identity(config) -> str:
     return FinetuneRecipe(config).identify()
 
 
+@pytest.mark.slow
 def test_killed_learner_restarts_from_the_latest_checkpoint(ray_cluster, vla_checkpoint, tmp_path_factory):
     root = tmp_path_factory.mktemp("finetune_learner_fault")
     killed: list = []
     config = _config(_overrides(root, vla_checkpoint, total_samples=384, max_failures=1))
     identity = finetune_identity(config)
     storage = root / "runs" / "finetune" / identity / "ray_train"
-    earlier = {actor.actor_id for actor in _train_workers()}
-    killer = threading.Thread(target=_kill_learner_after_first_checkpoint, args=(storage, killed, earlier), daemon=True)
+    earlier = {actor.actor_id for actor in ray_cluster.alive_actors("RayTrainWorker")}
+    killer = threading.Thread(
+        target=_kill_learner_after_first_checkpoint, args=(ray_cluster, storage, killed, earlier), daemon=True
+    )
     killer.start()
     recipe, final, metrics = run_finetune(config)
     killer.join(timeout=5)

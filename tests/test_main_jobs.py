@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -45,44 +47,13 @@ def test_sim_demo_rejects_a_bad_key_before_starting_ray(tmp_path):
     assert "Started a local Ray instance" not in proc.stderr
 
 
-# One bench2drive route, one seed, the video on it: every evaluate output at the smallest size.
-TINY_EVALUATE = (
-    "evaluate.suites=[bench2drive]",
-    "evaluate.route_limit=1",
-    "evaluate.seeds=1",
-    "evaluate.video.routes=[{suite: bench2drive, route_id: 0}]",
-)
-
-
-def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tmp_path):
-    # The default runs folder and MLflow store are relative (as in `make run`): Ray tasks and Ray
-    # Train workers run elsewhere, so this checks they all land under the job's working directory.
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "pipelines/full.py"),
-            "prep.num_routes=2",
-            "prep.max_steps_per_route=30",
-            "pretrain.epochs=1",
-            "finetune.total_samples=128",
-            "finetune.ppo.total_batch=64",
-            "finetune.ppo.minibatch=16",
-            "finetune.simulators.num_actors=1",  # the local default 1 x 8 spends start-up on 128 samples
-            "finetune.simulators.envs_per_actor=4",
-            # The learning curve (evaluate's plot) from one short validation route, driven at 0 and 128.
-            "finetune.validation.routes=1",
-            "finetune.validation.first_route=1",
-            *TINY_EVALUATE,
-        ],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env={**__import__("os").environ, "RAY_AUTH_MODE": "disabled", "SDL_VIDEODRIVER": "dummy"},
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    summary, _ = json.JSONDecoder().raw_decode(proc.stdout[proc.stdout.index("{") :])
-    stages, runs = summary["stages"], tmp_path / "runs"
+@pytest.mark.slow
+def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tiny_pipeline):
+    # conftest's tiny_pipeline ran pipelines/full.py as its own process with the relative default runs
+    # folder and MLflow store (as in `make run`): Ray tasks and Ray Train workers run elsewhere, so this
+    # checks they all land under the job's working directory.
+    summary, root = tiny_pipeline.summary, tiny_pipeline.root
+    stages, runs = summary["stages"], root / "runs"
     for name, output in (("prep", ""), ("pretrain", "vla.pt"), ("finetune", "finetuned.pt")):
         folder = runs / name / stages[name]["identity"]
         assert Path(stages[name]["folder"]) == folder and (folder / "complete.json").is_file()
@@ -91,7 +62,7 @@ def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tmp_path):
         if output:
             assert Path(next(iter(stages[name]["outputs"].values()))) == folder / output
             assert (folder / output).is_file()
-    assert (runs / "prep" / "latest" / "manifest.json").is_file() and (tmp_path / "mlflow.db").is_file()
+    assert (runs / "prep" / "latest" / "manifest.json").is_file() and (root / "mlflow.db").is_file()
     assert stages["prep"]["metrics"]["train_samples"] > 0 and stages["prep"]["metrics"]["val_samples"] > 0
     assert stages["finetune"]["metrics"]["samples"] == 128
     # evaluate: the IL row from pretrain's checkpoint, CLEAR from finetune's, the learning curve from its run
@@ -99,7 +70,8 @@ def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tmp_path):
     assert set(evaluate["closed_loop"]) == {"IL", "CLEAR", "expert"}
     assert evaluate["modes"]["IL"] != evaluate["modes"]["CLEAR"]
     assert Path(evaluate["artifacts"]["learning_curve_png"]).is_file()
-    assert "| IL" in proc.stdout and "| CLEAR" in proc.stdout and "mlflow ui --backend-store-uri" in proc.stdout
+    stdout = tiny_pipeline.stdout
+    assert "| IL" in stdout and "| CLEAR" in stdout and "mlflow ui --backend-store-uri" in stdout
 
 
 def test_full_pipeline_validates_every_stage_before_work(tmp_path):

@@ -15,8 +15,6 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from clear.config import StageInputError, load_config
-from pipelines.prep import DEFAULT_CONFIG as PREP_CONFIG
-from pipelines.prep import PrepConfig, PrepRecipe
 from pipelines.pretrain import DEFAULT_CONFIG, PretrainConfig, PretrainRecipe, rank_order, run_pretrain
 
 LEARNERS = 2
@@ -36,30 +34,11 @@ def test_every_rank_gets_the_same_number_of_samples_and_all_samples_are_used(num
 
 
 @pytest.fixture(scope="module")
-def dataset(ray_cluster, tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("pretrain_learners")
-    prep = PrepRecipe(
-        load_config(
-            PrepConfig,
-            PREP_CONFIG,
-            [
-                f"runs_root={root / 'runs'}",
-                f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}",
-                f"tracking.artifact_root={root / 'art'}",
-                "num_routes=2",
-                "max_steps_per_route=30",
-                "routes_per_task=1",
-            ],
-        )
-    )
-    prep.setup()
-    prep.run()
-    prep.cleanup()
-    return prep.root  # <root>/runs/prep/<identity>
+def dataset(tiny_prep) -> Path:
+    return tiny_prep.dataset  # the session's 2-route dataset (conftest), read only
 
 
-def _config(dataset: Path, overrides: list[str]) -> PretrainConfig:
-    root = dataset.parents[2]
+def _config(dataset: Path, root: Path, overrides: list[str]) -> PretrainConfig:
     return load_config(
         PretrainConfig,
         DEFAULT_CONFIG,
@@ -80,7 +59,7 @@ def _config(dataset: Path, overrides: list[str]) -> PretrainConfig:
 # A rank stuck in an unmatched all-reduce waits gloo's 30 min. The default "signal" method did not interrupt
 # Ray Train's fit here (still waiting 200 s past its timeout), so "thread": it dumps stacks and ends pytest.
 @pytest.mark.timeout(300, method="thread")
-def test_two_learners_on_an_odd_sample_count_finish_with_equal_steps(ray_cluster, dataset):
+def test_two_learners_on_an_odd_sample_count_finish_with_equal_steps(ray_cluster, dataset, tmp_path):
     train = json.loads((dataset / "manifest.json").read_text())["splits"]["train"]["samples"]
     assert train % LEARNERS == 1, f"the test needs an odd train count, prep made {train}"
     # One batch holds a whole floor(train / 2) slice: the rank with the extra sample needs one more batch.
@@ -88,7 +67,7 @@ def test_two_learners_on_an_odd_sample_count_finish_with_equal_steps(ray_cluster
     node = ray_cluster.cluster.add_node(num_cpus=LEARNERS, resources={PAIR_RESOURCE: LEARNERS})
     ray_cluster.cluster.wait_for_nodes()
     try:
-        recipe, final = run_pretrain(_config(dataset, ["epochs=1", f"batch_size={batch_size}"]))
+        recipe, final = run_pretrain(_config(dataset, tmp_path, ["epochs=1", f"batch_size={batch_size}"]))
     finally:
         ray_cluster.cluster.remove_node(node)
     client = MlflowClient(tracking_uri=recipe.tracker.uri)

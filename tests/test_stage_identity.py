@@ -22,7 +22,9 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+import ray.train
 from mlflow.tracking import MlflowClient
+from shared_runs import TINY_PREP, stage_where  # tests/shared_runs.py
 
 from clear.config import load_config
 from clear.runs.stages import (
@@ -44,7 +46,6 @@ from pipelines.pretrain import DEFAULT_CONFIG as PRETRAIN_CONFIG
 from pipelines.pretrain import PretrainConfig, PretrainRecipe, run_pretrain
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY_PREP = ["num_routes=2", "max_steps_per_route=30", "routes_per_task=1"]
 
 
 def _tracking(root: Path) -> TrackingConfig:
@@ -52,11 +53,7 @@ def _tracking(root: Path) -> TrackingConfig:
 
 
 def _where(root: Path) -> list[str]:
-    return [
-        f"runs_root={root / 'runs'}",
-        f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}",
-        f"tracking.artifact_root={root / 'art'}",
-    ]
+    return stage_where(root)
 
 
 def _client(root: Path) -> MlflowClient:
@@ -230,11 +227,11 @@ def test_metric_buffer_logs_each_step_once_across_a_resume(tmp_path):
 
 # -- the stages on the cluster -------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def workspace(ray_cluster, tmp_path_factory):
-    """One runs folder and MLflow store for the end-to-end tests, with the tiny dataset already made."""
-    root = tmp_path_factory.mktemp("stages")
-    recipe, manifest = run_prep(load_config(PrepConfig, PREP_CONFIG, [*_where(root), *TINY_PREP]))
-    return root, recipe.root, manifest
+def workspace(tiny_prep, tmp_path_factory):
+    """One runs folder and MLflow store for the end-to-end tests, with the tiny dataset already made
+    (a copy of the session's: these tests add runs to it)."""
+    prep = tiny_prep.copy_to(tmp_path_factory.mktemp("stages") / "root")
+    return prep.root, prep.dataset, prep.manifest
 
 
 def test_a_damaged_dataset_is_rebuilt_and_overwrite_leaves_no_stale_shard(workspace):
@@ -282,18 +279,12 @@ def test_a_changed_config_or_rebuilt_dataset_is_a_new_identity_never_a_resume(wo
     assert follows.identify() != one.identity  # same pretrain config, another dataset: another identity
 
 
-def _train_workers() -> list:
-    from ray.util.state import list_actors
-
-    return list_actors(filters=[("class_name", "=", "RayTrainWorker"), ("state", "=", "ALIVE")])
-
-
-def _kill_a_learner_once_checkpointed(storage: Path, killed: list, earlier: set) -> None:
+def _kill_a_learner_once_checkpointed(cluster, storage: Path, killed: list, earlier: set) -> None:
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline:
         if any(p.is_dir() for p in storage.glob("*/checkpoint_*")):
             # Not a worker of an earlier test's run that the state API still lists as alive.
-            alive = [actor for actor in _train_workers() if actor.actor_id not in earlier]
+            alive = [actor for actor in cluster.alive_actors("RayTrainWorker") if actor.actor_id not in earlier]
             if alive:
                 os.kill(alive[0].pid, signal.SIGKILL)
                 killed.append(alive[0].pid)
@@ -302,7 +293,8 @@ def _kill_a_learner_once_checkpointed(storage: Path, killed: list, earlier: set)
 
 
 @pytest.mark.timeout(400)
-def test_a_killed_run_resumes_its_checkpoint_in_the_same_mlflow_run_logging_each_step_once(workspace):
+@pytest.mark.slow
+def test_a_killed_run_resumes_its_checkpoint_in_the_same_mlflow_run_logging_each_step_once(workspace, ray_cluster):
     root, dataset, _ = workspace
     config = lambda: load_config(  # noqa: E731
         PretrainConfig, PRETRAIN_CONFIG, [*_where(root), f"data_dir={dataset}", "epochs=8", "max_failures=0"]
@@ -310,11 +302,13 @@ def test_a_killed_run_resumes_its_checkpoint_in_the_same_mlflow_run_logging_each
     identity = PretrainRecipe(config()).identify()
     storage = root / "runs" / "pretrain" / identity / "ray_train"
     killed: list = []
-    earlier = {actor.actor_id for actor in _train_workers()}
-    killer = threading.Thread(target=_kill_a_learner_once_checkpointed, args=(storage, killed, earlier), daemon=True)
+    earlier = {actor.actor_id for actor in ray_cluster.alive_actors("RayTrainWorker")}
+    killer = threading.Thread(
+        target=_kill_a_learner_once_checkpointed, args=(ray_cluster, storage, killed, earlier), daemon=True
+    )
     killer.start()
-    with pytest.raises(Exception):  # noqa: B017 - whatever Ray Train raises for a dead worker group
-        run_pretrain(config())
+    with pytest.raises(ray.train.WorkerGroupError, match="Training failed due to worker errors"):
+        run_pretrain(config())  # max_failures=0: the dead worker ends the run
     killer.join(timeout=5)
     assert killed, "no learner was killed"
     client = _client(root)
@@ -356,71 +350,55 @@ def test_a_run_of_an_identity_another_process_runs_is_refused_on_the_command_lin
 
 
 # -- full.py ----------------------------------------------------------------------------------------------------
-# The evaluate stage at its smallest: IL and CLEAR on one bench2drive route, one seed, nothing else.
-TINY_EVALUATE = (
-    "evaluate.suites=[bench2drive]",
-    "evaluate.route_limit=1",
-    "evaluate.seeds=1",
+# The evaluate stage at its smallest, for the reruns below: the CLEAR row on one bench2drive route, one seed.
+CLEAR_ROW_ONLY = (
     "evaluate.policies.expert=null",
-    "evaluate.policies.IL=null",  # the CLEAR row alone: a stage to reuse or rerun, one episode per run
+    "evaluate.policies.IL=null",
     "evaluate.baseline=null",
     "evaluate.video.routes=[]",
     "evaluate.open_loop.enabled=false",
 )
 
 
-def _full(root: Path, *extra: str) -> dict:
-    return full.main(
-        [
-            *_where(root),
-            *(f"prep.{o}" for o in TINY_PREP),
-            "pretrain.epochs=1",
-            "pretrain.seed=1",  # not the identity another test here trains (which the pipeline would reuse)
-            "finetune.total_samples=128",
-            "finetune.ppo.total_batch=64",
-            "finetune.ppo.minibatch=16",
-            "finetune.simulators.num_actors=1",  # less start-up than the 2 x 8 local default
-            "finetune.simulators.envs_per_actor=4",
-            "finetune.checkpoint_every=1",
-            "finetune.validation.every_samples=0",  # the curve is tests/test_main_jobs.py's
-            *TINY_EVALUATE,
-            *extra,
-        ]
-    )
+def _full(root: Path, overrides: tuple[str, ...], *extra: str) -> dict:
+    return full.main([*_where(root), *overrides, *extra])
 
 
 @pytest.mark.timeout(600)
-def test_full_nests_its_stages_reuses_them_and_reruns_one_when_forced(workspace):
-    root, dataset, _ = workspace
+@pytest.mark.slow
+def test_full_nests_its_stages_reuses_them_and_reruns_one_when_forced(tiny_pipeline, ray_cluster, tmp_path):
+    # The session's finished pipeline (conftest), copied: the reruns below add runs and remove files.
+    first, overrides = tiny_pipeline.summary, tiny_pipeline.overrides
+    root = tiny_pipeline.copy_to(tmp_path / "pipeline")
     client = _client(root)
-    first = _full(root)
     parent = first["parent_run_id"]
     stages = first["stages"]
-    assert stages["prep"]["reused_from"] is not None  # the workspace's dataset: same config, same identity
-    assert stages["pretrain"]["reused_from"] is None and stages["finetune"]["reused_from"] is None
     for name, stage in stages.items():
         tags = client.get_run(stage["mlflow_run_id"]).data.tags
         assert tags[PARENT_TAG] == parent and tags["stage"] == name, name
-    assert stages["prep"]["outputs"]["dataset"] == str(dataset)
     pretrain_tags = client.get_run(stages["pretrain"]["mlflow_run_id"]).data.tags
-    assert pretrain_tags["data_dir"] == str(dataset)  # handed over by the path recorded on prep's run
+    assert pretrain_tags["data_dir"] == stages["prep"]["outputs"]["dataset"]  # handed over by prep's run's tag
     finetune_tags = client.get_run(stages["finetune"]["mlflow_run_id"]).data.tags
     assert finetune_tags["pretrain_checkpoint"] == pretrain_tags["output.checkpoint"]
     assert client.get_run(parent).info.status == "FINISHED"
 
-    again = _full(root)  # nothing changed: every stage reused, under a new parent run
+    again = _full(root, overrides)  # nothing changed: every stage reused, under a new parent run
     assert again["parent_run_id"] != parent
     for name, stage in again["stages"].items():
         tags = client.get_run(stage["mlflow_run_id"]).data.tags
         assert tags["reused"] == "true" and tags[PARENT_TAG] == again["parent_run_id"], name
-        assert stage["reused_from"] == (stages[name]["reused_from"] or stages[name]["mlflow_run_id"]), name
+        assert stage["reused_from"] == stages[name]["mlflow_run_id"], name
+        assert Path(stage["folder"]) == root / "runs" / name / stages[name]["identity"], name  # the copy's
     assert again["stages"]["finetune"]["metrics"]["samples"] == 128  # the producing run's metrics
+    dataset = again["stages"]["prep"]["outputs"]["dataset"]
+    assert client.get_run(again["stages"]["pretrain"]["mlflow_run_id"]).data.tags["data_dir"] == dataset
 
-    forced = _full(root, "--force", "finetune")
+    # From here on the evaluate stage drives the CLEAR row alone (a new evaluate identity, one episode).
+    forced = _full(root, (*overrides, *CLEAR_ROW_ONLY), "--force", "finetune")
     assert forced["stages"]["pretrain"]["reused_from"] == stages["pretrain"]["mlflow_run_id"]
     rerun = forced["stages"]["finetune"]
     assert rerun["reused_from"] is None and rerun["mlflow_run_id"] != stages["finetune"]["mlflow_run_id"]
-    assert rerun["folder"] == stages["finetune"]["folder"]  # same identity, rebuilt from update 0
+    assert rerun["folder"] == again["stages"]["finetune"]["folder"]  # same identity, rebuilt from update 0
     assert _steps(client, rerun["mlflow_run_id"], "samples") == [64, 128]
 
     # Killed mid-finetune: its run RUNNING with a Ray Train checkpoint, the parent RUNNING, no complete.json.
@@ -431,7 +409,7 @@ def test_full_nests_its_stages_reuses_them_and_reruns_one_when_forced(workspace)
     pipeline_folder = (root / "runs" / "full" / LATEST).resolve()  # the pipeline's own folder (its parent run)
     (pipeline_folder / COMPLETE_FILE).unlink()
     client.update_run(forced["parent_run_id"], "RUNNING")
-    resumed = _full(root)
+    resumed = _full(root, (*overrides, *CLEAR_ROW_ONLY))
     assert resumed["parent_run_id"] == forced["parent_run_id"]  # the killed pipeline's parent, reopened
     finetune = resumed["stages"]["finetune"]
     assert finetune["mlflow_run_id"] == rerun["mlflow_run_id"] and finetune["reused_from"] is None
