@@ -47,6 +47,7 @@ def test_sim_demo_rejects_a_bad_key_before_starting_ray(tmp_path):
     assert "Started a local Ray instance" not in proc.stderr
 
 
+@pytest.mark.timeout(900)  # the session's tiny pipeline (conftest) runs in this test's setup when it is first
 @pytest.mark.slow
 def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tiny_pipeline):
     # conftest's tiny_pipeline ran pipelines/full.py as its own process with the relative default runs

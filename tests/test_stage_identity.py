@@ -364,7 +364,7 @@ def _full(root: Path, overrides: tuple[str, ...], *extra: str) -> dict:
     return full.main([*_where(root), *overrides, *extra])
 
 
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(1200)  # with the session's tiny pipeline (conftest) when this test is its first user
 @pytest.mark.slow
 def test_full_nests_its_stages_reuses_them_and_reruns_one_when_forced(tiny_pipeline, ray_cluster, tmp_path):
     # The session's finished pipeline (conftest), copied: the reruns below add runs and remove files.
