@@ -135,7 +135,7 @@ def test_killed_attempt_is_reopened_and_other_identities_orphans_are_closed(tmp_
     first = StageRun(tmp_path / "runs", "demo", "aaa", tracker)
     first.open({"lr": 1})
     MetricBuffer(first.tracker).replay([{"step": 1, "timestamp_ms": 1, "metrics": {"loss": 2.0}}])
-    first._unlock()  # killed: the lock goes with the process, the MLflow run stays RUNNING
+    first._folder_lock.release()  # killed: the lock goes with the process, the MLflow run stays RUNNING
     killed = first.tracker.active_run_id
     client = _client(tmp_path)
     assert client.get_run(killed).info.status == "RUNNING"
