@@ -20,22 +20,15 @@ import copy  # noqa: E402
 from typing import Any  # noqa: E402
 
 import torch  # noqa: E402
+from _ppo_core_runs import SB3_NAMES  # noqa: E402
 
 from clear.benchmarking import emit, json_stdout  # noqa: E402
-from clear.rl import Batch, MLPActorCritic, PPOConfig, ppo_update  # noqa: E402
+from clear.models.actor_critic import MLPActorCritic  # noqa: E402
+from clear.rl import Batch, PPOConfig, ppo_update  # noqa: E402
 
 NAME = "ppo_vs_sb3_update"
 SAMPLES = 256  # 4 envs x 64 steps: SB3's first rollout, one minibatch
 HPARAMS: dict[str, Any] = dict(gamma=0.99, gae_lambda=0.95, ent_coef=0.01, max_grad_norm=0.5)
-# SB3's module names for CLEAR's MLPActorCritic layers.
-SB3_NAMES = {
-    "actor_mean.0": "mlp_extractor.policy_net.0",
-    "actor_mean.2": "mlp_extractor.policy_net.2",
-    "actor_mean.4": "action_net",
-    "critic.0": "mlp_extractor.value_net.0",
-    "critic.2": "mlp_extractor.value_net.2",
-    "critic.4": "value_net",
-}
 
 
 def sb3_first_update() -> dict[str, Any]:
