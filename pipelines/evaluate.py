@@ -36,21 +36,25 @@ from typing import Any, ClassVar
 from clear.cluster import ClusterConfig, connect, shutdown
 from clear.config import (
     ConfigError,
-    StageInputError,
     check,
     config_hash,
-    config_section,
     parse_stage_command,
     stage_main,
     validate_section,
 )
 from clear.envs import route_count
 from clear.envs.drive_env import DriveEnvConfig
-from clear.eval.closed_loop import HELD_OUT_SUITES, PROTOCOL, EpisodeProgress, drive_suite
-from clear.eval.open_loop import OpenLoopConfig, check_open_loop_dataset, dataset_open_loop
-from clear.eval.policies import EXPERT, MODES, LoadedPolicy, check_source, load_acting_policy
+from clear.eval.closed_loop import (
+    HELD_OUT_SUITES,
+    PROTOCOL,
+    EpisodeProgress,
+    check_backend_rows,
+    check_suites,
+    drive_suite,
+)
+from clear.eval.open_loop import OpenLoopConfig, check_open_loop_dataset, dataset_open_loop, split_content_hash
+from clear.eval.policies import EXPERT, MODES, LoadedPolicy, check_policy_rows, check_sources, load_acting_policy
 from clear.eval.report import (
-    LABEL_PATTERN,
     baseline_differences,
     check_finetune_run,
     closed_loop_summaries,
@@ -60,19 +64,19 @@ from clear.eval.report import (
     write_summary,
     write_tables,
 )
-from clear.eval.videos import VideoConfig, compose_route_videos, record_routes
+from clear.eval.videos import VideoConfig, check_video_kinds, compose_route_videos, record_routes
 from clear.models.acting import FrozenVLAPolicy
 from clear.rollout import SimPoolConfig, derive_seed
 from clear.rollout.episode_result import EpisodeResult
 from clear.rollout.episode_runner import EpisodeJob
 from clear.rollout.stepper import CollectionConfig
-from clear.runs.identity import hash_payload, identity_config, stage_identity
-from clear.runs.job_paths import check_stage_paths, resolve_runs_root
+from clear.runs.identity import identity_config, stage_identity
+from clear.runs.job_paths import resolve_stage_paths
 from clear.runs.recipe import StageOutputs, add_force_flag, run_stage
 from clear.runs.shared_storage import check_shared_storage
 from clear.runs.stages import StageOptions, StageResult, StageRun
 from clear.runs.store import ensure_local
-from clear.runs.tracking import Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
+from clear.runs.tracking import Tracker, TrackingConfig, probe_tracking
 
 log = logging.getLogger("clear.evaluate")
 
@@ -121,30 +125,8 @@ class EvaluateConfig:
     IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("policies", "open_loop.data_dir", "simulators", "collection")
 
     def validate(self) -> None:
-        self.policies = {label: source for label, source in self.policies.items() if source is not None}
-        if not self.policies:
-            raise ConfigError("config key 'policies': no policy to evaluate (every entry is null)")
-        for label, source in list(self.policies.items()):
-            if not LABEL_PATTERN.match(label):
-                raise ConfigError(
-                    f"config key 'policies.{label}': a label may hold letters, digits, '_', '.', '-' only "
-                    "(it names metrics and files)"
-                )
-            assert source is not None  # None entries were dropped above
-            if source != EXPERT:  # existence is checked at setup: in full.py an earlier stage writes it
-                self.policies[label] = str(Path(source).resolve())
-        if self.baseline is not None and self.baseline not in self.policies:
-            raise ConfigError(
-                f"config key 'baseline': {self.baseline!r} is not one of the policies {sorted(self.policies)}; "
-                "name the row to compare against, or null"
-            )
-        if not self.suites or len(set(self.suites)) != len(self.suites):
-            raise ConfigError(f"config key 'suites': needs distinct held-out suites, got {self.suites}")
-        for suite in self.suites:
-            if suite not in HELD_OUT_SUITES:
-                raise ConfigError(
-                    f"config key 'suites': {suite!r} is not a held-out suite ({', '.join(HELD_OUT_SUITES)})"
-                )
+        self.policies = dict(check_policy_rows(self.policies, self.baseline))
+        check_suites(self.suites)
         check(self, "seeds", ge=1)
         check(self, "seed", ge=0)
         if self.route_limit is not None:  # null: every route
@@ -170,7 +152,7 @@ class EvaluateConfig:
             self.env.suite = self.suites[0]  # every suite is driven with env.suite replaced: check the first
         validate_section("env", self.env)
         if self.env.backend != "highway":
-            check_backend_rows(self)
+            check_backend_rows(self.env, self.suites, bool(self.video.routes))
         validate_section("simulators", self.simulators)
         validate_section("collection", self.collection)
         if self.simulators.autoreset:
@@ -179,19 +161,10 @@ class EvaluateConfig:
                 f"got {self.simulators.autoreset}"
             )
         validate_section("open_loop", self.open_loop)
-        validate_section("video", self.video, self.seeds)
-        for label in self.video.policies if self.video.routes else []:
-            if label not in self.policies:
-                raise ConfigError(
-                    f"config key 'video.policies': {label!r} is not one of the policies {sorted(self.policies)}; "
-                    "list the rows to record, or set video.routes=[] to record none"
-                )
+        validate_section("video", self.video, self.seeds, self.policies)
         validate_section("cluster", self.cluster)
         validate_section("tracking", self.tracking)
-        check_stage_paths(self)  # in a Ray job, relative outputs would land in Ray's temporary copy
-        self.runs_root = resolve_runs_root(self.runs_root)
-        self.tracking.tracking_uri = resolve_tracking_uri(self.tracking.tracking_uri)
-        self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
+        resolve_stage_paths(self)
 
     def route_ids(self, suite: str) -> list[int]:
         """The suite's routes, or ``route_limit`` of them spread evenly over it: a suite is ordered by
@@ -204,21 +177,6 @@ class EvaluateConfig:
     def episode_seed(self, seed_index: int, route_id: int) -> int:
         """The reset seed of a route's ``seed_index``-th evaluation episode: the same for every policy."""
         return derive_seed(self.seed, seed_index, route_id)
-
-
-def check_backend_rows(config: EvaluateConfig) -> None:
-    """What a non-highway backend cannot do here, refused before any work: the video (it replays
-    highway-env's state), suites without a route file. The expert row drives the backend's own expert
-    (CARLA: ``clear.envs.route_expert``)."""
-    backend = config.env.backend
-    if config.video.routes:
-        raise ConfigError(
-            f"config key 'video.routes': the qualitative video replays highway-env episodes; with env.backend "
-            f"{backend!r} set video.routes=[]"
-        )
-    with config_section("env.carla"):
-        for suite in config.suites:
-            config.env.carla.route_file(suite)
 
 
 class EvaluateRecipe:
@@ -242,26 +200,14 @@ class EvaluateRecipe:
     # -- validate: every input checked before any work ---------------------------------------------------
     def validate(self) -> str:
         cfg = self.config
-        vlas: dict[str, tuple[str, dict]] = {}  # label -> (source, its VLA's checkpoint payload)
         if cfg.open_loop.enabled:  # inputs made on another node under an object-store runs_root: fetched
             ensure_local(cfg.open_loop.data_dir, cfg.runs_root)
-        for label, source in cfg.policies.items():
-            assert source is not None
+        sources = {label: str(source) for label, source in cfg.policies.items()}
+        for source in sources.values():
             if source != EXPERT:
                 ensure_local(source, cfg.runs_root)
-            try:
-                kind, payload, _ = check_source(source, cfg.env, cfg.il_speed_horizon_s)
-            except StageInputError as error:  # name the row as well as the file
-                raise StageInputError(f"policies.{label}: {error}") from None
-            self.kinds[label] = kind
-            if payload is not None:
-                vlas[label] = (source, payload["vla"] if kind == "finetuned" else payload)
-        if cfg.video.routes:
-            for label in cfg.video.policies:
-                if self.kinds[label] == EXPERT:
-                    raise ConfigError(
-                        f"config key 'video.policies': {label!r} is the expert, which has no VLA plan to draw"
-                    )
+        self.kinds, vlas = check_sources(sources, cfg.env, cfg.il_speed_horizon_s)
+        check_video_kinds(cfg.video, self.kinds)
         if cfg.open_loop.enabled and any(kind != EXPERT for kind in self.kinds.values()):
             self.manifest = check_open_loop_dataset(cfg.open_loop, vlas)
         probe_tracking(cfg.tracking)  # an unreachable tracking server fails here, before any work
@@ -279,9 +225,7 @@ class EvaluateRecipe:
             for label, source in self.config.policies.items()
         }
         if self.manifest is not None:
-            split = self.config.open_loop.split  # only that split's shards are read
-            shards = sorted((e["file"], e["rows"], e["sha256"]) for e in self.manifest["shards"] if e["split"] == split)
-            inputs["open_loop_dataset"] = hash_payload({"config_hash": self.manifest["config_hash"], "shards": shards})
+            inputs["open_loop_dataset"] = split_content_hash(self.manifest, self.config.open_loop.split)
         return inputs
 
     def tags(self) -> dict[str, str]:

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import ClassVar
 
 from clear.cluster import ClusterConfig, connect, shutdown
-from clear.cluster.learner_group import check_retention, export_checkpoint_file, fit_learner_group
+from clear.cluster.learner_group import LearnerGroup, check_retention, export_checkpoint_file, fit_learner_group
 from clear.config import ConfigError, check, config_hash, parse_stage_command, stage_main, to_dict, validate_section
 from clear.envs.drive_env import DriveEnvConfig
 from clear.eval.validation import TERMINATIONS, ValidationConfig, drive_validation
@@ -45,12 +45,12 @@ from clear.rollout import SimPoolConfig
 from clear.rollout.preemption import PreemptionConfig
 from clear.rollout.stepper import CollectionConfig
 from clear.runs.identity import identity_config, stage_identity
-from clear.runs.job_paths import check_stage_paths, resolve_runs_root
+from clear.runs.job_paths import resolve_stage_paths
 from clear.runs.recipe import StageOutputs, add_force_flag, run_stage
 from clear.runs.shared_storage import check_shared_storage
 from clear.runs.stages import StageOptions, StageRun
 from clear.runs.store import ensure_local, scrub
-from clear.runs.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
+from clear.runs.tracking import MetricBuffer, Tracker, TrackingConfig, probe_tracking
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "finetune.yaml"
 # The paper's scaling ablation: (total samples, total batch, minibatch).
@@ -125,6 +125,17 @@ class FinetuneConfig:
         """T: steps per env per update."""
         return self.ppo.total_batch // (self.num_learners * self.envs_per_learner)
 
+    def learner_group(self) -> LearnerGroup:
+        """The Ray Train worker group this config asks for."""
+        return LearnerGroup(
+            self.num_learners,
+            self.use_gpu,
+            self.cpus_per_learner,
+            self.cluster.learner_resource,
+            self.max_failures,
+            self.keep_checkpoints,
+        )
+
     def validate(self) -> None:
         if self.scaling_point is not None:
             if self.scaling_point not in SCALING_LADDER:
@@ -167,10 +178,7 @@ class FinetuneConfig:
         # Ray Train workers do not run in the driver's working directory: resolve paths here.
         # runs/pretrain/latest/vla.pt -> the identity folder it points at now
         self.pretrain_checkpoint = str(Path(self.pretrain_checkpoint).resolve())
-        check_stage_paths(self)  # in a Ray job, relative outputs would land in Ray's temporary copy
-        self.runs_root = resolve_runs_root(self.runs_root)
-        self.tracking.tracking_uri = resolve_tracking_uri(self.tracking.tracking_uri)
-        self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
+        resolve_stage_paths(self)
 
 
 # -- the learner worker (runs inside Ray Train) -------------------------------------------------------
@@ -281,20 +289,8 @@ class FinetuneRecipe:
     def run(self) -> None:
         cfg = self.config
         assert self.stage is not None
-        storage_path, storage_filesystem = self.stage.train_storage()  # ray_train/: the folder's, or the store's
-        result = fit_learner_group(
-            train_loop_per_worker,
-            {"config": cfg, "run_id": self.tracker.run_id, "board": self.board, "identity": self.identity},
-            num_workers=cfg.num_learners,
-            use_gpu=cfg.use_gpu,
-            cpus_per_worker=cfg.cpus_per_learner,
-            learner_resource=cfg.cluster.learner_resource,
-            run_name=self.stage.run_name,  # identity-derived: another config never resumes this run
-            storage_path=storage_path,
-            storage_filesystem=storage_filesystem,
-            max_failures=cfg.max_failures,
-            keep_checkpoints=cfg.keep_checkpoints,
-        )
+        loop_config = {"config": cfg, "run_id": self.tracker.run_id, "board": self.board, "identity": self.identity}
+        result = fit_learner_group(train_loop_per_worker, loop_config, cfg.learner_group(), self.stage)
         self.last_report = dict(result.metrics or {})
         self.final = export_checkpoint_file(result, FINETUNED_FILE, self.stage.folder, "finetuning")
         self.tracker.log_artifact(self.final, artifact_path="checkpoints")

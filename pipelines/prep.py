@@ -57,12 +57,12 @@ from clear.envs import DriveEnvConfig, make_env, make_env_config, route_count
 from clear.envs.expert_driving import OPEN_LOOP_HORIZONS_S, drive_route, expert_summary
 from clear.envs.labels import LabelConfig
 from clear.runs.identity import identity_config, stage_identity
-from clear.runs.job_paths import check_stage_paths, resolve_runs_root
+from clear.runs.job_paths import resolve_stage_paths
 from clear.runs.recipe import StageOutputs, add_force_flag, run_stage
 from clear.runs.shared_storage import check_shared_storage
 from clear.runs.stages import StageOptions, StageRun
 from clear.runs.store import open_store, scrub
-from clear.runs.tracking import Tracker, TrackingConfig, probe_tracking, resolve_tracking_uri
+from clear.runs.tracking import Tracker, TrackingConfig, probe_tracking
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "prep.yaml"
 # Part of the dataset's identity: bump it when what prep writes for the same config changes, so an
@@ -128,11 +128,7 @@ class PrepConfig:
             )
         validate_section("cluster", self.cluster)
         validate_section("tracking", self.tracking)
-        # Ray tasks do not run in the driver's working directory: shards must get absolute paths.
-        check_stage_paths(self)  # in a Ray job, relative outputs would land in Ray's temporary copy
-        self.runs_root = resolve_runs_root(self.runs_root)
-        self.tracking.tracking_uri = resolve_tracking_uri(self.tracking.tracking_uri)
-        self.tracking.artifact_root = str(Path(self.tracking.artifact_root).resolve())
+        resolve_stage_paths(self)
 
 
 def _num_val_routes(config: PrepConfig) -> int:

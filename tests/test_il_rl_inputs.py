@@ -11,8 +11,8 @@ import numpy as np
 import torch
 
 from clear.data.shards import Sample
+from clear.il.batches import make_batch, sample_observation
 from clear.models.acting import FrozenVLAPolicy, PolicyConfig, build_actor_critic
-from clear.models.il_batches import make_batch, sample_observation
 from clear.models.policies import FEATURES
 from clear.models.synthetic import synthetic_observation, tiny_random_vla
 

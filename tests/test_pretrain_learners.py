@@ -15,7 +15,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from clear.config import StageInputError, load_config
-from clear.models.il_batches import rank_order
+from clear.il.batches import rank_order
 from clear.runs.recipe import run_stage
 from pipelines.pretrain import DEFAULT_CONFIG, PretrainConfig, PretrainRecipe
 

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from clear.atomic import atomic_output
 from clear.config import ConfigError
@@ -31,46 +32,73 @@ def learner_resources(cpus_per_worker: float, learner_resource: str) -> dict[str
     return {"CPU": cpus_per_worker, learner_resource: 1}
 
 
-def fit_learner_group(
-    train_loop: Callable[[dict], None],
-    loop_config: dict,
-    *,
-    num_workers: int,
-    use_gpu: bool,
-    cpus_per_worker: float,
-    learner_resource: str,
-    run_name: str,
-    storage_path: str | Path,
-    max_failures: int,
-    storage_filesystem: Any = None,
-    keep_checkpoints: int | None = None,
-) -> Any:
-    """Run ``train_loop`` on ``num_workers`` workers, each needing {CPU, learner tag: 1}; the Ray Train result.
+@dataclass(frozen=True)
+class LearnerGroup:
+    """How a training stage's Ray Train worker group is sized, placed and kept alive."""
 
-    ``storage_path`` / ``storage_filesystem``: where Ray Train keeps checkpoints (a pyarrow.fs filesystem for
-    an object store, ``StageRun.train_storage``; None: the local file system).
-    ``keep_checkpoints``: how many of the latest checkpoints stay on storage (None: all). A resumed or
-    restarted run needs only the latest; at paper scale every checkpoint embeds the 1B VLA."""
+    num_workers: int
+    use_gpu: bool
+    cpus_per_worker: float
+    learner_resource: str  # each worker needs one unit of this resource tag
+    max_failures: int  # learner failures the group restarts from its latest checkpoint
+    # How many of the latest checkpoints stay on storage (None: all). A resumed or restarted run needs only
+    # the latest; at paper scale every checkpoint embeds the 1B VLA.
+    keep_checkpoints: int | None = None
+
+
+class TrainStorage(Protocol):
+    """Where a stage's Ray Train run lives (``clear.runs.stages.StageRun`` is one)."""
+
+    run_name: str  # identity-derived: another config never resumes this run
+
+    def train_storage(self) -> tuple[str, Any]: ...  # (path, pyarrow.fs filesystem or None: local)
+
+
+def fit_learner_group(
+    train_loop: Callable[[dict], None], loop_config: dict, group: LearnerGroup, stage: TrainStorage
+) -> Any:
+    """Run ``train_loop`` on ``group.num_workers`` workers, each needing {CPU, learner tag: 1}; the Ray Train
+    result. Checkpoints go to the stage's storage (its folder's ``ray_train/``, or the object store's)."""
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
+    storage_path, storage_filesystem = stage.train_storage()
     trainer = TorchTrainer(
         train_loop,
         train_loop_config=loop_config,
         scaling_config=ScalingConfig(
-            num_workers=num_workers,
-            use_gpu=use_gpu,
-            resources_per_worker=learner_resources(cpus_per_worker, learner_resource),
+            num_workers=group.num_workers,
+            use_gpu=group.use_gpu,
+            resources_per_worker=learner_resources(group.cpus_per_worker, group.learner_resource),
         ),
         run_config=RunConfig(
-            name=run_name,
+            name=stage.run_name,
             storage_path=str(storage_path),
             storage_filesystem=storage_filesystem,
-            failure_config=FailureConfig(max_failures=max_failures),
-            checkpoint_config=CheckpointConfig(num_to_keep=keep_checkpoints),
+            failure_config=FailureConfig(max_failures=group.max_failures),
+            checkpoint_config=CheckpointConfig(num_to_keep=group.keep_checkpoints),
         ),
     )
     return trainer.fit()
+
+
+def resume_state(filename: str, identity: str, stage: str) -> dict | None:
+    """The training state ``filename`` in the group's latest Ray Train checkpoint (a restarted worker group
+    or a resumed run), or None at the start; refuses a checkpoint of another run (``identity``)."""
+    import ray.train
+    import torch
+
+    checkpoint = ray.train.get_checkpoint()
+    if checkpoint is None:
+        return None
+    with checkpoint.as_directory() as folder:
+        state = torch.load(Path(folder) / filename, map_location="cpu", weights_only=True)
+    if state.get("identity") != identity:  # only a hand-copied folder gets here
+        raise RuntimeError(
+            f"the checkpoint in {folder} belongs to {stage} {state.get('identity')}, not "
+            f"{identity}: refusing to resume another run"
+        )
+    return state
 
 
 def export_checkpoint_file(result: Any, filename: str, output_dir: Path, stage: str) -> Path:

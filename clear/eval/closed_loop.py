@@ -12,7 +12,9 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 
+from clear.config import ConfigError, config_section
 from clear.envs import DriveEnvFactory
+from clear.envs.drive_env import DriveEnvConfig
 from clear.eval.policies import LoadedPolicy
 from clear.rollout import SimPoolConfig, build_pool
 from clear.rollout.episode_result import EpisodeResult
@@ -25,6 +27,29 @@ HELD_OUT_SUITES = ("longest6", "bench2drive")  # the train suite is what finetun
 PROTOCOL = "leaderboard"
 
 OnResult = Callable[[EpisodeResult, int, int], None]  # (result, jobs done, jobs in all) of one runner
+
+
+def check_suites(suites: Sequence[str]) -> None:
+    """``ConfigError`` unless ``suites`` are distinct held-out suites."""
+    if not suites or len(set(suites)) != len(suites):
+        raise ConfigError(f"config key 'suites': needs distinct held-out suites, got {list(suites)}")
+    for suite in suites:
+        if suite not in HELD_OUT_SUITES:
+            raise ConfigError(f"config key 'suites': {suite!r} is not a held-out suite ({', '.join(HELD_OUT_SUITES)})")
+
+
+def check_backend_rows(env: DriveEnvConfig, suites: Sequence[str], records_video: bool) -> None:
+    """What a non-highway backend cannot do here, refused before any work: the video (it replays
+    highway-env's state), suites without a route file. The expert row drives the backend's own expert
+    (CARLA: ``clear.envs.route_expert``)."""
+    if records_video:
+        raise ConfigError(
+            f"config key 'video.routes': the qualitative video replays highway-env episodes; with env.backend "
+            f"{env.backend!r} set video.routes=[]"
+        )
+    with config_section("env.carla"):
+        for suite in suites:
+            env.carla.route_file(suite)
 
 
 class EpisodeProgress:

@@ -19,6 +19,7 @@ import numpy as np
 
 from clear.config import ConfigError, StageInputError, check
 from clear.envs.open_loop import open_loop_metrics
+from clear.runs.identity import hash_payload
 
 # One held-out sample: (observation in the env's format, expert speed waypoints (N_w, 2),
 # logged vehicles at the horizons (V, H, 2), NaN where absent).
@@ -90,11 +91,17 @@ def check_open_loop_dataset(cfg: OpenLoopConfig, vlas: Mapping[str, tuple[str, M
     return manifest
 
 
+def split_content_hash(manifest: Mapping[str, Any], split: str) -> str:
+    """What open-loop evaluation reads of the dataset, as one hash: its config hash and ``split``'s shards."""
+    shards = sorted((e["file"], e["rows"], e["sha256"]) for e in manifest["shards"] if e["split"] == split)
+    return hash_payload({"config_hash": manifest["config_hash"], "shards": shards})
+
+
 def dataset_open_loop(vla: Any, tokenizer: Any, cfg: OpenLoopConfig, manifest: dict[str, Any]) -> dict[str, float]:
     """``vla_open_loop`` on the ``cfg.split`` samples of the dataset ``manifest`` describes (already verified),
     against the logged vehicles at ``cfg.horizons``."""
     from clear.data.shards import iter_samples
-    from clear.models.il_batches import sample_observation
+    from clear.il.batches import sample_observation
 
     logged = [float(h) for h in manifest["open_loop_horizons_s"]]
     columns = [logged.index(h) for h in cfg.horizons]

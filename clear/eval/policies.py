@@ -211,3 +211,45 @@ def load_acting_policy(
 
 def _il_config(speed_horizon_s: float) -> PolicyConfig:
     return PolicyConfig(action_space="waypoint", hidden=1, layers=1, speed_horizon_s=speed_horizon_s)
+
+
+def check_policy_rows(policies: dict[str, str | None], baseline: str | None) -> dict[str, str]:
+    """The ``policies`` table rows without the null entries, file sources made absolute; ``ConfigError``
+    for a label that cannot name metrics and files, or a ``baseline`` that is not one of the rows."""
+    from clear.eval.report import LABEL_PATTERN
+
+    rows = {label: source for label, source in policies.items() if source is not None}
+    if not rows:
+        raise ConfigError("config key 'policies': no policy to evaluate (every entry is null)")
+    for label, source in rows.items():
+        if not LABEL_PATTERN.match(label):
+            raise ConfigError(
+                f"config key 'policies.{label}': a label may hold letters, digits, '_', '.', '-' only "
+                "(it names metrics and files)"
+            )
+        if source != EXPERT:  # existence is checked at setup: in full.py an earlier stage writes it
+            rows[label] = str(Path(source).resolve())
+    if baseline is not None and baseline not in rows:
+        raise ConfigError(
+            f"config key 'baseline': {baseline!r} is not one of the policies {sorted(rows)}; "
+            "name the row to compare against, or null"
+        )
+    return rows
+
+
+def check_sources(
+    policies: dict[str, str], env_config: DriveEnvConfig, il_speed_horizon_s: float
+) -> tuple[dict[str, str], dict[str, tuple[str, dict]]]:
+    """``check_source`` for every row: (label -> kind, label -> (source, its VLA's checkpoint payload)).
+    A refused source names its row as well as its file."""
+    kinds: dict[str, str] = {}
+    vlas: dict[str, tuple[str, dict]] = {}
+    for label, source in policies.items():
+        try:
+            kind, payload, _ = check_source(source, env_config, il_speed_horizon_s)
+        except StageInputError as error:
+            raise StageInputError(f"policies.{label}: {error}") from None
+        kinds[label] = kind
+        if payload is not None:
+            vlas[label] = (source, payload["vla"] if kind == "finetuned" else payload)
+    return kinds, vlas

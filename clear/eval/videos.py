@@ -4,14 +4,14 @@ recorded once more, and the policies' panels stacked into one GIF / MP4 per rout
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from clear.config import ConfigError, check
 from clear.envs.routes import suite_size
 from clear.eval.closed_loop import HELD_OUT_SUITES, PROTOCOL
-from clear.eval.policies import LoadedPolicy
+from clear.eval.policies import EXPERT, LoadedPolicy
 from clear.eval.qualitative import (
     PlanCarryingPolicy,
     PlanOverlayEnvFactory,
@@ -47,7 +47,8 @@ class VideoConfig:
     max_frames: int = 300  # longer episodes are shown every k-th step (played at real time)
     format: str = "gif"  # gif | mp4 (mp4 needs imageio-ffmpeg)
 
-    def validate(self, seeds: int) -> None:
+    def validate(self, seeds: int, rows: Collection[str] = ()) -> None:
+        """Also: each label in ``policies`` is one of the evaluation's ``rows`` (checked when routes are set)."""
         for index, route in enumerate(self.routes):
             if route.suite not in HELD_OUT_SUITES:
                 raise ConfigError(
@@ -60,6 +61,12 @@ class VideoConfig:
                 )
         if self.routes and not self.policies:
             raise ConfigError("config key 'policies': a video needs at least one policy label")
+        for label in self.policies if self.routes else []:
+            if label not in rows:
+                raise ConfigError(
+                    f"config key 'policies': {label!r} is not one of the policies {sorted(rows)}; "
+                    "list the rows to record, or set video.routes=[] to record none"
+                )
         if not 0 <= self.seed_index < seeds:
             raise ConfigError(f"config key 'seed_index': must be in [0, seeds={seeds}), got {self.seed_index}")
         check(self, "scale", "max_frames", ge=1)
@@ -102,3 +109,10 @@ def compose_route_videos(
         fps = max(1, round(policy_frequency / stride))  # every stride-th step: still real time
         videos.append(compose_video(panels, folder / name, fps=fps, scale=video.scale))
     return videos
+
+
+def check_video_kinds(video: VideoConfig, kinds: dict[str, str]) -> None:
+    """A recorded row must have a VLA plan to draw: the expert has none."""
+    for label in video.policies if video.routes else []:
+        if kinds[label] == EXPERT:
+            raise ConfigError(f"config key 'video.policies': {label!r} is the expert, which has no VLA plan to draw")

@@ -36,6 +36,7 @@ import torch
 import torch.distributed as dist
 
 from clear.cluster import ClusterConfig
+from clear.cluster.learner_group import resume_state
 from clear.envs import DriveEnvFactory
 from clear.envs.drive_env import DriveEnvConfig
 from clear.models.acting import FrozenVLAPolicy, PolicyConfig, build_actor_critic
@@ -171,16 +172,9 @@ def run_learner(
     agent = initial_actor_critic(cfg, vla.feature_dim).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.ppo.lr, eps=1e-5)
     counters = {"update": 0, "samples": 0, "env_steps": 0, "dropped_steps": 0, "lost_episodes": 0}
-    checkpoint = ray.train.get_checkpoint()
     pending_metrics: list = []
-    if checkpoint is not None:  # learner restart or resumed run: continue from the sample counter
-        with checkpoint.as_directory() as folder:
-            state = torch.load(Path(folder) / TRAIN_STATE_FILE, map_location="cpu", weights_only=True)
-        if state.get("identity") != identity:  # only a hand-copied folder gets here
-            raise RuntimeError(
-                f"the checkpoint in {folder} belongs to finetune {state.get('identity')}, not "
-                f"{identity}: refusing to resume another run"
-            )
+    state = resume_state(TRAIN_STATE_FILE, identity, "finetune")
+    if state is not None:  # learner restart or resumed run: continue from the sample counter
         agent.load_state_dict(state["agent"])
         optimizer.load_state_dict(state["optimizer"])
         counters.update(state["counters"])

@@ -20,6 +20,7 @@ from typing import Any
 
 from clear.config import ConfigError
 from clear.runs.store import check_runs_root, is_store_uri, uri_scheme
+from clear.runs.tracking import resolve_tracking_uri
 
 # Set by Ray's job supervisor on every entrypoint it starts (ray/_private/runtime_env/constants.py);
 # its metadata carries the job's submission id.
@@ -123,3 +124,13 @@ def check_stage_paths(config: Any, prefix: str = "") -> None:
     check_job_paths({f"{prefix}runs_root": config.runs_root}, tracking.tracking_uri, tracking_key=key)
     if str(tracking.tracking_uri).startswith("sqlite:"):  # (checked after the store itself, which names the fix)
         check_job_paths({f"{prefix}tracking.artifact_root": tracking.artifact_root}, tracking.tracking_uri)
+
+
+def resolve_stage_paths(config: Any) -> None:
+    """The last step of a stage config's ``validate``: ``check_stage_paths``, then ``runs_root`` and the
+    tracking store made absolute, because Ray tasks and Train workers do not run in the driver's working
+    directory (relative outputs would land in Ray's temporary copy of it)."""
+    check_stage_paths(config)
+    config.runs_root = resolve_runs_root(config.runs_root)
+    config.tracking.tracking_uri = resolve_tracking_uri(config.tracking.tracking_uri)
+    config.tracking.artifact_root = str(Path(config.tracking.artifact_root).resolve())

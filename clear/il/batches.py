@@ -1,6 +1,6 @@
 """What imitation learning feeds the VLA: dataset samples as the env's observations (the very format it
 reads at RL time), the commentary / VQA mix of the language targets, batches, each learner's share of an
-epoch and the learning-rate schedule (``pipelines/pretrain.py``'s learners use them).
+epoch and the learning-rate schedule (``clear.il.learner`` uses them).
 """
 
 from __future__ import annotations
