@@ -269,19 +269,20 @@ def test_rerun_of_the_same_identity_reuses_and_a_changed_one_is_new(smoke_run, v
     assert changed != recipe.identity and same == recipe.identity
 
 
-def _kill_first_simulator_after(cluster, delay_s: float, killed: list) -> None:
-    deadline = time.monotonic() + 120
+def _kill_a_simulator_after_first_checkpoint(cluster, storage: Path, killed: list) -> None:
+    """SIGKILL the simulator actor once the first update is checkpointed: the run is then mid-rollout
+    of a later update, whatever the machine's speed (a fixed delay could land before or after the run)."""
+    import os
+    import signal
+
+    deadline = time.monotonic() + 180
     while time.monotonic() < deadline:
         alive = cluster.alive_actors("SimulatorHost")
-        if alive:
-            time.sleep(delay_s)
-            import os
-            import signal
-
+        if alive and any(p.is_dir() for p in storage.glob("*/checkpoint_*")):
             os.kill(alive[0].pid, signal.SIGKILL)  # the actor runs on this machine (local cluster)
             killed.append(alive[0].pid)
             return
-        time.sleep(0.2)
+        time.sleep(0.1)
 
 
 @pytest.mark.slow
@@ -290,17 +291,21 @@ def test_killed_simulator_mid_run_is_survived_with_exact_sample_accounting(
 ):
     root = tmp_path_factory.mktemp("finetune_fault")
     killed: list = []
-    killer = threading.Thread(target=_kill_first_simulator_after, args=(ray_cluster, 3.0, killed), daemon=True)
+    config = _config(_overrides(root, vla_checkpoint, total_samples=384))
+    storage = root / "runs" / "finetune" / finetune_identity(config) / "ray_train"
+    killer = threading.Thread(
+        target=_kill_a_simulator_after_first_checkpoint, args=(ray_cluster, storage, killed), daemon=True
+    )
     killer.start()
-    recipe, result = finetune_stage(_config(_overrides(root, vla_checkpoint, total_samples=960)))
+    recipe, result = finetune_stage(config)
     metrics = recipe.last_report  # Ray Train's last report
     killer.join(timeout=5)
-    assert killed, "the simulator actor was never seen alive"
+    assert killed, "the simulator actor was never seen alive after a checkpoint"
     assert metrics["lost_episodes"] >= 1 and metrics["dropped_steps"] >= 1
     # Every env step is either trained on or dropped; the counter counts trained samples only.
     assert metrics["env_steps"] == metrics["samples"] + metrics["dropped_steps"]
     assert metrics["env_steps"] == 64 * metrics["update"]  # one learner: no preemption, full rollouts
-    assert metrics["samples"] >= 960
+    assert metrics["samples"] >= 384
     assert MlflowClient(tracking_uri=recipe.tracker.uri).get_run(recipe.tracker.run_id).info.status == "FINISHED"
     assert ray.is_initialized()
 

@@ -1,0 +1,72 @@
+"""The simulator's behaviour, pinned: digests of whole episodes recorded on the plain highway-env path.
+
+Recorded on main at 3c9ff98 (before any simulator speed-up): for each suite, two routes, the privileged
+expert and a fixed random policy, reset seed 1000 + route, at most 120 policy steps, camera on. A change
+that makes the env faster must leave every digest (observations with the camera image, rewards, end
+flags, infos) and every step count as it is; a digest that moves is a behaviour change, to be explained,
+never re-recorded to make the test pass.
+"""
+
+import pytest
+
+from clear.envs import make_env
+from clear.envs.behaviour_digest import episode_digest, expert_policy, random_policy
+
+MAX_STEPS = 120
+PROTOCOLS = {"train": "train", "validation": "train", "longest6": "leaderboard", "bench2drive": "leaderboard"}
+# "suite/route/policy": (the first 16 hex digits of the episode's sha256, policy steps driven)
+RECORDED = {
+    "train/0/expert": ("081c21a914be9b16", 101),
+    "train/0/random": ("0256832b7980d3c4", 14),
+    "train/7/expert": ("418ba10e7754b995", 118),
+    "train/7/random": ("0b8a72803275a1e6", 3),
+    "validation/0/expert": ("601129d20e64259f", 120),
+    "validation/0/random": ("2b033cf3177f87b1", 9),
+    "validation/3/expert": ("9c43f4a0eec560fb", 67),
+    "validation/3/random": ("cd25e91b8c2c55a5", 5),
+    "longest6/0/expert": ("326d0a2510f817fa", 120),
+    "longest6/0/random": ("5ce309eb5bb48d76", 120),
+    "longest6/5/expert": ("03a3d2552e4051a9", 120),
+    "longest6/5/random": ("9061a3d2cfe830e2", 120),
+    "bench2drive/0/expert": ("bbd01e2145e7654e", 112),
+    "bench2drive/0/random": ("380d58ad49fa6c98", 120),
+    "bench2drive/23/expert": ("1d63ac32ab38d96e", 57),
+    "bench2drive/23/random": ("c644f4be1558d2bc", 120),
+}
+
+
+def _cases():
+    return sorted({tuple(key.split("/")[:2]) for key in RECORDED})
+
+
+@pytest.mark.parametrize("suite, route", _cases())
+def test_episodes_match_the_recorded_digests(suite, route):
+    env = make_env(suite=suite, protocol=PROTOCOLS[suite])
+    for name in ("expert", "random"):
+        policy = expert_policy if name == "expert" else random_policy(int(route))
+        digest, steps = episode_digest(env, policy, route_id=int(route), seed=1000 + int(route), max_steps=MAX_STEPS)
+        assert (digest[:16], steps) == RECORDED[f"{suite}/{route}/{name}"], f"{suite} route {route}, {name}"
+
+
+def test_the_digest_sees_a_one_bit_change_and_rejects_what_it_cannot_hash():
+    import hashlib
+
+    import numpy as np
+
+    from clear.envs.behaviour_digest import _feed
+
+    def digest(value):
+        h = hashlib.sha256()
+        _feed(h, value)
+        return h.hexdigest()
+
+    x = np.float64(0.1)
+    assert digest({"r": x}) != digest({"r": np.nextafter(x, 1.0)})  # one ulp
+    assert len({digest(v) for v in (1, 1.0, True, "1", [1], None)}) == 6
+    image = np.zeros((2, 2, 3), np.uint8)
+    flipped = image.copy()
+    flipped[1, 1, 2] = 1
+    assert digest(image) != digest(flipped)
+    assert digest({"a": 1, "b": 2}) == digest({"b": 2, "a": 1})  # key order does not matter
+    with pytest.raises(TypeError, match="cannot hash a object"):
+        digest(object())
