@@ -138,6 +138,16 @@ def test_cheap_benchmark_quick_mode_prints_one_json_with_its_setup(script, keys)
     assert result["setup"]["quick"] is True
 
 
+def test_env_speed_quick_drives_bit_identical_episodes_on_both_engines():
+    result = _run_json("env_speed.py", "--quick")
+    assert result["setup"]["quick"] is True and {"speedup_train", "speedup_longest6"} <= set(result)
+    for suite in ("train", "longest6"):
+        row = result["suites"][suite]
+        assert row["plain"]["steps"] == row["fast"]["steps"] == 10, suite
+        assert row["identical"] is True and row["plain"]["digest"] == row["fast"]["digest"], suite
+    assert result["identical"] is True
+
+
 def test_scale_sim_quick_runs_through_the_pool_with_resets():
     result = _run_json("scale_sim.py", "--quick", "--obs", "tiny", timeout=240)
     assert sorted(result["runs"]) == ["4_tiny_completion", "4_tiny_sync"]  # both modes, one run

@@ -39,13 +39,15 @@ def _cases():
     return sorted({tuple(key.split("/")[:2]) for key in RECORDED})
 
 
+@pytest.mark.parametrize("engine", ["plain", "fast"])  # highway-env as shipped; clear.envs.fast_highway
 @pytest.mark.parametrize("suite, route", _cases())
-def test_episodes_match_the_recorded_digests(suite, route):
-    env = make_env(suite=suite, protocol=PROTOCOLS[suite])
+def test_episodes_match_the_recorded_digests(suite, route, engine):
+    env = make_env(suite=suite, protocol=PROTOCOLS[suite], highway={"engine": engine})
     for name in ("expert", "random"):
         policy = expert_policy if name == "expert" else random_policy(int(route))
         digest, steps = episode_digest(env, policy, route_id=int(route), seed=1000 + int(route), max_steps=MAX_STEPS)
-        assert (digest[:16], steps) == RECORDED[f"{suite}/{route}/{name}"], f"{suite} route {route}, {name}"
+        assert (digest[:16], steps) == RECORDED[f"{suite}/{route}/{name}"], f"{suite} route {route}, {name}, {engine}"
+    assert type(env.road).__name__ == {"plain": "Road", "fast": "FastRoad"}[engine]  # the engine asked for
 
 
 def test_the_digest_sees_a_one_bit_change_and_rejects_what_it_cannot_hash():
@@ -53,11 +55,11 @@ def test_the_digest_sees_a_one_bit_change_and_rejects_what_it_cannot_hash():
 
     import numpy as np
 
-    from clear.envs.behaviour_digest import _feed
+    from clear.envs.behaviour_digest import feed
 
     def digest(value):
         h = hashlib.sha256()
-        _feed(h, value)
+        feed(h, value)
         return h.hexdigest()
 
     x = np.float64(0.1)

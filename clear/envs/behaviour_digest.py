@@ -20,18 +20,18 @@ import numpy as np
 DigestPolicy = Callable[[Any, Any, int], np.ndarray]
 
 
-def _feed(h: Any, value: Any) -> None:
+def feed(h: Any, value: Any) -> None:
     """Hash ``value`` with its type and structure, so that e.g. 1, 1.0, True and "1" differ."""
     if isinstance(value, Mapping):
         h.update(b"{%d" % len(value))
         for key in sorted(value, key=str):
-            _feed(h, str(key))
-            _feed(h, value[key])
+            feed(h, str(key))
+            feed(h, value[key])
         h.update(b"}")
     elif isinstance(value, (list, tuple)):
         h.update(b"[%d" % len(value))
         for item in value:
-            _feed(h, item)
+            feed(h, item)
         h.update(b"]")
     elif isinstance(value, np.ndarray):
         array = np.ascontiguousarray(value)
@@ -56,12 +56,12 @@ def episode_digest(env: Any, policy: DigestPolicy, *, route_id: int, seed: int, 
     most ``max_steps`` steps or until the episode ends."""
     h = hashlib.sha256()
     obs, info = env.reset(seed=seed, options={"route_id": route_id})
-    _feed(h, (obs, info))
+    feed(h, (obs, info))
     steps = 0
     while steps < max_steps:
         obs, reward, terminated, truncated, info = env.step(policy(env, obs, steps))
         steps += 1
-        _feed(h, (obs, reward, terminated, truncated, info))
+        feed(h, (obs, reward, terminated, truncated, info))
         if terminated or truncated:
             break
     return h.hexdigest(), steps

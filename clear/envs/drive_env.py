@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import string
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -32,6 +32,9 @@ PROMPT_CHARSET = string.ascii_letters + string.digits + " .,:;?!-/%()'"
 PROMPT_MAX_LENGTH = 160
 
 
+HIGHWAY_ENGINES = ("fast", "plain")  # env.highway.engine (clear.envs.fast_highway)
+
+
 @dataclass
 class HighwayBackendConfig:
     """highway-env's own knobs (``backend: highway``): its background traffic, off-road and off-route rules. The
@@ -43,8 +46,15 @@ class HighwayBackendConfig:
     max_vehicles: int = 24  # cap on simulated vehicles (cost is O(N^2))
     off_road_margin: float = 0.5  # metres beyond the lane edge (vehicle centre) that count as off-road
     route_deviation_distance: float = 4.0  # metres away from every route lane that end the route (CARLA: 30)
+    # fast: lane projections memoised within a frame (clear.envs.fast_highway), bit-identical to plain:
+    # highway-env as shipped, the reference of tests/test_env_digests.py and of benchmarks/env_speed.py.
+    engine: str = "fast"
+    # How fast, not what: the same episodes on either engine, so no stage's identity depends on it.
+    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("engine",)
 
     def validate(self) -> None:
+        if self.engine not in HIGHWAY_ENGINES:
+            raise ConfigError(f"config key 'engine': must be one of {', '.join(HIGHWAY_ENGINES)}, got {self.engine!r}")
         check(self, "traffic_window_ahead", "route_deviation_distance", gt=0)
         check(self, "traffic_window_behind", "traffic_density_scale", "max_vehicles", ge=0)
 

@@ -20,13 +20,13 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
-from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 
 from clear.config import ConfigError
 from clear.envs.camera import EGO_COLOR, WAYPOINT_COLORS, BevCamera
 from clear.envs.controller import WaypointController, eta_to_acceleration, steer_to_angle
 from clear.envs.drive_env import DriveEnvConfig, checked_action, drive_prompt, drive_spaces, make_env_config
+from clear.envs.fast_highway import engine_types
 from clear.envs.metrics import EpisodeMetrics, comfort_violations
 from clear.envs.navigation import route_command, route_target_points
 from clear.envs.privileged import PrivilegedState
@@ -82,11 +82,12 @@ class DriveEnv(gym.Env):
         if route_id is None:
             route_id = int(self.np_random.integers(0, suite_size(self.config.suite)))
         self.spec_route = make_route(self.config.suite, int(route_id))
-        self.geometry = RouteGeometry(self.spec_route)
+        lane_type, road_type = engine_types(self.config.highway.engine)  # fast: bit-identical, memoised
+        self.geometry = RouteGeometry(self.spec_route, lane_type)
         traffic_seed = int(self.np_random.integers(0, 2**31 - 1))
         # Connected-lane neighbour search: without it IDM traffic is blind to a vehicle just past
         # the end of its lane segment and rear-ends it at segment boundaries.
-        self.road = Road(
+        self.road = road_type(
             network=self.geometry.network,
             np_random=np.random.RandomState(traffic_seed),
             record_history=False,

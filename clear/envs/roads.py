@@ -34,10 +34,12 @@ ROUTE_END_MARGIN = 20.0
 C, S, N = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
 
 
-def _main_lane(x0: float, x1: float, lane: int, lanes: int, limit: float) -> StraightLane:
+def _main_lane(
+    x0: float, x1: float, lane: int, lanes: int, limit: float, lane_type: type[StraightLane] = StraightLane
+) -> StraightLane:
     y = lane * LANE_WIDTH
     line_types = (C if lane == 0 else S, C if lane == lanes - 1 else N)
-    return StraightLane((x0, y), (x1, y), line_types=line_types, speed_limit=limit)
+    return lane_type((x0, y), (x1, y), line_types=line_types, speed_limit=limit)
 
 
 @dataclass(frozen=True)
@@ -53,8 +55,9 @@ class Crossing:
 class RouteGeometry:
     """A route's road network plus the queries on it: progress, speed limit, valid lanes."""
 
-    def __init__(self, spec: RouteSpec):
+    def __init__(self, spec: RouteSpec, lane_type: type[StraightLane] = StraightLane):
         self.spec = spec
+        self.lane_type = lane_type  # every lane is straight; clear.envs.fast_highway's remembers its projections
         self.network = RoadNetwork()
         self.route_edges: list[tuple[str, str]] = []
         self.edge_offset: dict[tuple[str, str], float] = {}
@@ -72,7 +75,9 @@ class RouteGeometry:
         progress0 = RAMP_LENGTH if spec.start_on_ramp else 0.0
         head_lanes = segs[0].lanes - (1 if spec.start_on_ramp or 0 in spec.on_ramps else 0)
         for i in range(head_lanes):
-            net.add_lane("head", "m0", _main_lane(-HEAD_LENGTH, 0.0, i, head_lanes, segs[0].speed_limit))
+            net.add_lane(
+                "head", "m0", _main_lane(-HEAD_LENGTH, 0.0, i, head_lanes, segs[0].speed_limit, self.lane_type)
+            )
         if spec.start_on_ramp:
             self._add_on_ramp(0, segs[0].lanes - 1, route=True)
         x = 0.0
@@ -82,7 +87,7 @@ class RouteGeometry:
             # reaches it while still on a route lane.
             length = seg.length + (ROUTE_END_MARGIN if k == len(segs) - 1 and not spec.exit_at_end else 0.0)
             for i in range(seg.lanes):
-                net.add_lane(*edge, _main_lane(x, x + length, i, seg.lanes, seg.speed_limit))
+                net.add_lane(*edge, _main_lane(x, x + length, i, seg.lanes, seg.speed_limit, self.lane_type))
             self.route_edges.append(edge)
             self.edge_offset[edge] = progress0 + x
             if k in spec.on_ramps:
@@ -93,11 +98,13 @@ class RouteGeometry:
         tail_lanes = last.lanes - (1 if spec.exit_at_end else 0)
         k_end = len(segs)
         for i in range(tail_lanes):
-            net.add_lane(f"m{k_end}", "tail", _main_lane(x, x + TAIL_LENGTH, i, tail_lanes, last.speed_limit))
+            net.add_lane(
+                f"m{k_end}", "tail", _main_lane(x, x + TAIL_LENGTH, i, tail_lanes, last.speed_limit, self.lane_type)
+            )
         if spec.exit_at_end:
             y = (last.lanes - 1) * LANE_WIDTH
             end = (x + EXIT_LENGTH * math.cos(EXIT_ANGLE), y + EXIT_LENGTH * math.sin(EXIT_ANGLE))
-            exit_lane = StraightLane((x, y), end, line_types=(C, C), speed_limit=RAMP_SPEED_LIMIT)
+            exit_lane = self.lane_type((x, y), end, line_types=(C, C), speed_limit=RAMP_SPEED_LIMIT)
             net.add_lane(f"m{k_end}", "exit", exit_lane)
             self.route_edges.append((f"m{k_end}", "exit"))
             self.edge_offset[(f"m{k_end}", "exit")] = progress0 + x
@@ -107,7 +114,7 @@ class RouteGeometry:
     def _add_on_ramp(self, k: int, accel_lane: int, route: bool, x_join: float = 0.0) -> None:
         y = accel_lane * LANE_WIDTH
         start = (x_join - RAMP_LENGTH, y + RAMP_LATERAL_OFFSET)
-        lane = StraightLane(start, (x_join, y), line_types=(C, C), speed_limit=RAMP_SPEED_LIMIT)
+        lane = self.lane_type(start, (x_join, y), line_types=(C, C), speed_limit=RAMP_SPEED_LIMIT)
         edge = (f"r{k}", f"m{k}")
         self.network.add_lane(*edge, lane)
         if route:
@@ -117,7 +124,7 @@ class RouteGeometry:
     def _add_crossing(self, x: float) -> None:
         top_y = -CROSSING_HALF_LENGTH
         bottom_y = CROSSING_HALF_LENGTH
-        lane = StraightLane((x, bottom_y), (x, top_y), line_types=(N, N), speed_limit=CROSSING_SPEED_LIMIT)
+        lane = self.lane_type((x, bottom_y), (x, top_y), line_types=(N, N), speed_limit=CROSSING_SPEED_LIMIT)
         self.network.add_lane("c0", "c1", lane)
         lanes = self.spec.segments[0].lanes
         road_top, road_bottom = -LANE_WIDTH / 2, (lanes - 0.5) * LANE_WIDTH

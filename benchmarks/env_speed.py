@@ -1,0 +1,109 @@
+"""The fast highway engine against highway-env as shipped: env steps/s on the train suite and on longest6.
+
+Both engines (``env.highway.engine``: ``plain`` and ``fast``, ``clear.envs.fast_highway``) drive the same
+expert episodes (same routes, same reset seeds, camera on) in this one process, in interleaved chunks
+(this machine's speed drifts by tens of percent over seconds). Only ``env.step`` is timed; the expert's
+planning is excluded. Every step of both engines goes into a behaviour digest per (suite, engine): the
+JSON says whether the two engines' digests are equal, i.e. whether they drove bit-identical episodes.
+
+    python benchmarks/env_speed.py [--rounds 6] [--chunk 100] [--quick]
+"""
+
+from __future__ import annotations
+
+from clear.benchmarking import bench_environment
+
+bench_environment()
+
+import argparse  # noqa: E402
+import hashlib  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+
+from clear.benchmarking import emit, machine_info  # noqa: E402
+from clear.envs import DriveEnv, make_env_config  # noqa: E402
+from clear.envs.behaviour_digest import feed  # noqa: E402
+
+SUITES = {"train": "train", "longest6": "leaderboard"}  # suite -> the protocol its episodes follow
+ENGINES = ("plain", "fast")
+
+
+class Runner:
+    """One env on one engine, stepped in chunks; episodes restart on the next route with the next seed."""
+
+    def __init__(self, suite: str, engine: str):
+        self.env = DriveEnv(make_env_config(suite=suite, protocol=SUITES[suite], highway={"engine": engine}))
+        self.digest = hashlib.sha256()
+        self.episodes, self.steps, self.vehicles = 0, 0, 0
+        self.rates: list[float] = []
+        self._reset()
+
+    def _reset(self) -> None:
+        feed(self.digest, self.env.reset(seed=self.episodes, options={"route_id": self.episodes}))
+
+    def chunk(self, steps: int) -> None:
+        stepping = 0.0
+        for _ in range(steps):
+            action = self.env.expert_action()
+            started = time.perf_counter()
+            transition = self.env.step(action)
+            stepping += time.perf_counter() - started
+            feed(self.digest, transition)
+            self.steps += 1
+            self.vehicles += len(self.env.road.vehicles)
+            if transition[2] or transition[3]:
+                self.episodes += 1
+                self._reset()
+        self.rates.append(steps / stepping)
+
+    def result(self) -> dict:
+        return {
+            "steps_per_s_median": statistics.median(self.rates),
+            "steps_per_s_min": min(self.rates),
+            "steps_per_s_max": max(self.rates),
+            "mean_vehicles": self.vehicles / self.steps,
+            "steps": self.steps,
+            "episodes_finished": self.episodes,
+            "digest": self.digest.hexdigest()[:16],
+        }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=6)
+    parser.add_argument("--chunk", type=int, default=100, help="steps per (suite, engine) per round")
+    parser.add_argument("--quick", action="store_true", help="1 round of 10 steps: a smoke run")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.rounds, args.chunk = 1, 10
+    runners = {(suite, engine): Runner(suite, engine) for suite in SUITES for engine in ENGINES}
+    for _ in range(args.rounds):
+        for runner in runners.values():
+            runner.chunk(args.chunk)
+    per_suite = {}
+    for suite in SUITES:
+        rows = {engine: runners[suite, engine].result() for engine in ENGINES}
+        rows["speedup"] = rows["fast"]["steps_per_s_median"] / rows["plain"]["steps_per_s_median"]
+        rows["identical"] = rows["fast"]["digest"] == rows["plain"]["digest"]
+        per_suite[suite] = rows
+    result = {
+        "benchmark": "env_speed",
+        "machine": machine_info(),
+        "setup": {
+            "quick": args.quick,
+            "rounds": args.rounds,
+            "chunk_steps": args.chunk,
+            "policy": "privileged expert; episode k: route k, reset seed k",
+            "measured": "steps/s inside env.step only (expert planning excluded), camera on, one process",
+        },
+        "suites": per_suite,
+        "speedup_train": per_suite["train"]["speedup"],
+        "speedup_longest6": per_suite["longest6"]["speedup"],
+        "identical": all(row["identical"] for row in per_suite.values()),
+    }
+    emit(result)
+    return result
+
+
+if __name__ == "__main__":
+    main()

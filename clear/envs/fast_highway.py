@@ -1,0 +1,67 @@
+"""highway-env made faster without changing what it computes: lane coordinates memoised within a frame.
+
+Where the time goes (cProfile, 400 expert steps, main at 3c9ff98): ``Road.neighbour_vehicles`` is about 30 %
+of an env step on the train suite and on longest6. Every vehicle's IDM / MOBIL asks for its neighbours
+on a lane, and each ask projects every other vehicle onto that lane and its connected segments
+(``StraightLane.local_coordinates``: 480k-560k calls per 400 steps, 24 % of the step on its own). Within
+one simulator frame no vehicle moves, so the same (lane, position) is projected again and again.
+
+``MemoStraightLane`` remembers each projection by the position's exact bytes, so a repeat returns the very
+floats the first computation gave (bit-identical behaviour, checked by ``tests/test_env_digests.py``);
+``FastRoad`` empties the memo at every frame so it holds one frame's positions at most. Selected by
+``env.highway.engine: fast`` (the default); ``plain`` is highway-env as shipped, the digests' reference.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from highway_env.road.lane import StraightLane
+from highway_env.road.road import Road
+
+from clear.envs.drive_env import HIGHWAY_ENGINES
+
+FLOAT64 = np.dtype(np.float64)
+
+
+class MemoStraightLane(StraightLane):
+    """A ``StraightLane`` whose ``local_coordinates`` remembers its answers until ``forget`` is called."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.frame_memo: dict[bytes, tuple[float, float]] = {}
+
+    def local_coordinates(self, position: np.ndarray) -> tuple[float, float]:
+        if type(position) is not np.ndarray or position.dtype is not FLOAT64 or position.size != 2:
+            return super().local_coordinates(position)  # only vehicle positions (2 float64s) are remembered
+        key = position.tobytes()  # the exact bits: a remembered answer is the one this position gave
+        found = self.frame_memo.get(key)
+        if found is None:
+            found = self.frame_memo[key] = super().local_coordinates(position)
+        return found
+
+    def forget(self) -> None:
+        self.frame_memo.clear()
+
+
+class FastRoad(Road):
+    """A ``Road`` over ``MemoStraightLane`` lanes that empties their memos as the vehicles move."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.memo_lanes = [lane for lane in self.network.lanes_list() if isinstance(lane, MemoStraightLane)]
+
+    def step(self, dt: float) -> None:
+        for lane in self.memo_lanes:
+            lane.forget()  # not needed for correctness (a memo is keyed by exact position): bounds its size
+        super().step(dt)
+
+
+def engine_types(engine: str) -> tuple[type[StraightLane], type[Road]]:
+    """(lane type, road type) of ``env.highway.engine``."""
+    if engine == "fast":
+        return MemoStraightLane, FastRoad
+    if engine == "plain":
+        return StraightLane, Road
+    raise ValueError(f"env.highway.engine: {engine!r} is not one of {', '.join(HIGHWAY_ENGINES)}")
