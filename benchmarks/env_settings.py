@@ -14,8 +14,8 @@ from clear.benchmarking import bench_environment
 bench_environment()
 
 import argparse  # noqa: E402
-import statistics  # noqa: E402
-import time  # noqa: E402
+
+from _env_runner import ChunkedRunner  # noqa: E402
 
 from clear.benchmarking import emit, machine_info  # noqa: E402
 from clear.envs import DriveEnv, make_env_config  # noqa: E402
@@ -36,42 +36,6 @@ VARIANTS = {
 }
 
 
-class Runner:
-    """One env under one setting variant, stepped in chunks so variants can be interleaved."""
-
-    def __init__(self, overrides: dict, seed: int = 0):
-        self.env = DriveEnv(make_env_config(suite="train", **overrides))
-        self.seed, self.episodes = seed, 0
-        self.env.reset(seed=seed)
-        self.rates: list[float] = []
-        self.vehicles = 0
-        self.steps = 0
-
-    def chunk(self, steps: int) -> None:
-        stepping = 0.0
-        for _ in range(steps):
-            action = self.env.expert_action()
-            started = time.perf_counter()
-            _, _, terminated, truncated, _ = self.env.step(action)
-            stepping += time.perf_counter() - started
-            self.vehicles += len(self.env.road.vehicles)
-            self.steps += 1
-            if terminated or truncated:
-                self.episodes += 1
-                self.env.reset(seed=self.seed + self.episodes)
-        self.rates.append(steps / stepping)
-
-    def result(self) -> dict:
-        return {
-            "steps_per_s_median": statistics.median(self.rates),
-            "steps_per_s_min": min(self.rates),
-            "steps_per_s_max": max(self.rates),
-            "mean_vehicles": self.vehicles / self.steps,
-            "steps": self.steps,
-            "episodes": self.episodes,
-        }
-
-
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=8)
@@ -80,7 +44,10 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.quick:
         args.rounds, args.chunk = 1, 10
-    runners = {name: Runner(overrides) for name, overrides in VARIANTS.items()}
+    runners = {
+        name: ChunkedRunner(DriveEnv(make_env_config(suite="train", **overrides)), lambda k: {"seed": k})
+        for name, overrides in VARIANTS.items()
+    }
     # Round-robin chunks: this machine's speed drifts by tens of percent over seconds, so variants
     # measured one after another would compare drift, not settings.
     for _ in range(args.rounds):

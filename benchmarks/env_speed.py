@@ -17,8 +17,9 @@ bench_environment()
 
 import argparse  # noqa: E402
 import hashlib  # noqa: E402
-import statistics  # noqa: E402
-import time  # noqa: E402
+from typing import Any  # noqa: E402
+
+from _env_runner import ChunkedRunner  # noqa: E402
 
 from clear.benchmarking import emit, machine_info  # noqa: E402
 from clear.envs import DriveEnv, make_env_config  # noqa: E402
@@ -28,44 +29,11 @@ SUITES = {"train": "train", "longest6": "leaderboard"}  # suite -> the protocol 
 ENGINES = ("plain", "fast")
 
 
-class Runner:
-    """One env on one engine, stepped in chunks; episodes restart on the next route with the next seed."""
-
-    def __init__(self, suite: str, engine: str):
-        self.env = DriveEnv(make_env_config(suite=suite, protocol=SUITES[suite], highway={"engine": engine}))
-        self.digest = hashlib.sha256()
-        self.episodes, self.steps, self.vehicles = 0, 0, 0
-        self.rates: list[float] = []
-        self._reset()
-
-    def _reset(self) -> None:
-        feed(self.digest, self.env.reset(seed=self.episodes, options={"route_id": self.episodes}))
-
-    def chunk(self, steps: int) -> None:
-        stepping = 0.0
-        for _ in range(steps):
-            action = self.env.expert_action()
-            started = time.perf_counter()
-            transition = self.env.step(action)
-            stepping += time.perf_counter() - started
-            feed(self.digest, transition)
-            self.steps += 1
-            self.vehicles += len(self.env.road.vehicles)
-            if transition[2] or transition[3]:
-                self.episodes += 1
-                self._reset()
-        self.rates.append(steps / stepping)
-
-    def result(self) -> dict:
-        return {
-            "steps_per_s_median": statistics.median(self.rates),
-            "steps_per_s_min": min(self.rates),
-            "steps_per_s_max": max(self.rates),
-            "mean_vehicles": self.vehicles / self.steps,
-            "steps": self.steps,
-            "episodes_finished": self.episodes,
-            "digest": self.digest.hexdigest()[:16],
-        }
+def runner(suite: str, engine: str) -> tuple[ChunkedRunner, Any]:
+    """The (suite, engine) runner and the digest every reset and transition of it goes into."""
+    digest = hashlib.sha256()
+    env = DriveEnv(make_env_config(suite=suite, protocol=SUITES[suite], highway={"engine": engine}))
+    return ChunkedRunner(env, lambda k: {"seed": k, "options": {"route_id": k}}, lambda t: feed(digest, t)), digest
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -76,13 +44,16 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.quick:
         args.rounds, args.chunk = 1, 10
-    runners = {(suite, engine): Runner(suite, engine) for suite in SUITES for engine in ENGINES}
+    runners = {(suite, engine): runner(suite, engine) for suite in SUITES for engine in ENGINES}
     for _ in range(args.rounds):
-        for runner in runners.values():
-            runner.chunk(args.chunk)
+        for each, _digest in runners.values():
+            each.chunk(args.chunk)
     per_suite = {}
     for suite in SUITES:
-        rows = {engine: runners[suite, engine].result() for engine in ENGINES}
+        rows: dict[str, Any] = {}
+        for engine in ENGINES:
+            each, digest = runners[suite, engine]
+            rows[engine] = {**each.result(), "digest": digest.hexdigest()[:16]}
         rows["speedup"] = rows["fast"]["steps_per_s_median"] / rows["plain"]["steps_per_s_median"]
         rows["identical"] = rows["fast"]["digest"] == rows["plain"]["digest"]
         per_suite[suite] = rows
