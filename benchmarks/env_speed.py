@@ -2,7 +2,8 @@
 
 Both engines (``env.highway.engine``: ``plain`` and ``fast``, ``clear.envs.fast_highway``) drive the same
 expert episodes (same routes, same reset seeds, camera on) in this one process, in interleaved chunks
-(this machine's speed drifts by tens of percent over seconds). Only ``env.step`` is timed; the expert's
+(this machine's speed drifts by tens of percent over seconds); ``speedup`` is the median over chunks of
+fast over plain steps/s, each chunk the same steps on both. Only ``env.step`` is timed; the expert's
 planning is excluded. Every step of both engines goes into a behaviour digest per (suite, engine): the
 JSON says whether the two engines' digests are equal, i.e. whether they drove bit-identical episodes.
 
@@ -17,6 +18,7 @@ bench_environment()
 
 import argparse  # noqa: E402
 import hashlib  # noqa: E402
+import statistics  # noqa: E402
 from typing import Any  # noqa: E402
 
 from _env_runner import ChunkedRunner  # noqa: E402
@@ -54,7 +56,11 @@ def main(argv: list[str] | None = None) -> dict:
         for engine in ENGINES:
             each, digest = runners[suite, engine]
             rows[engine] = {**each.result(), "digest": digest.hexdigest()[:16]}
-        rows["speedup"] = rows["fast"]["steps_per_s_median"] / rows["plain"]["steps_per_s_median"]
+        # Both engines drive the same chunk of the same episodes in a round: the ratio is paired per chunk
+        # (a chunk's rate swings 2-4x with the traffic around the ego, which a ratio of medians would mix in).
+        plain, fast = runners[suite, "plain"][0], runners[suite, "fast"][0]
+        rows["speedup"] = statistics.median(f / p for f, p in zip(fast.rates, plain.rates, strict=True))
+        rows["speedup_total_time"] = sum(1 / p for p in plain.rates) / sum(1 / f for f in fast.rates)
         rows["identical"] = rows["fast"]["digest"] == rows["plain"]["digest"]
         per_suite[suite] = rows
     result = {
