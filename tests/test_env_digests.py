@@ -72,3 +72,11 @@ def test_the_digest_sees_a_one_bit_change_and_rejects_what_it_cannot_hash():
     assert digest({"a": 1, "b": 2}) == digest({"b": 2, "a": 1})  # key order does not matter
     with pytest.raises(TypeError, match="cannot hash a object"):
         digest(object())
+
+
+def test_an_unknown_engine_is_refused_naming_its_key():
+    from clear.config import ConfigError
+    from clear.envs import make_env_config
+
+    with pytest.raises(ConfigError, match=r"config key 'highway.engine': must be one of fast, plain, got 'turbo'"):
+        make_env_config(highway={"engine": "turbo"})
