@@ -53,9 +53,32 @@ class FastRoad(Road):
         self.memo_lanes = [lane for lane in self.network.lanes_list() if isinstance(lane, MemoStraightLane)]
 
     def step(self, dt: float) -> None:
+        """``Road.step``: every vehicle moves, then each pair (i < j, in order) and each object is checked for a
+        collision. A pair farther apart than ``_is_colliding``'s own spherical pre-check (plus a margin far
+        above rounding) would return "no contact" and change nothing, so it is not asked."""
         for lane in self.memo_lanes:
             lane.forget()  # not needed for correctness (a memo is keyed by exact position): bounds its size
-        super().step(dt)
+        vehicles = self.vehicles
+        for vehicle in vehicles:
+            vehicle.step(dt)
+        near = _maybe_touching(vehicles, dt) if len(vehicles) > 1 else None
+        for i, vehicle in enumerate(vehicles):
+            for j in range(i + 1, len(vehicles)):
+                if near is not None and near[i, j]:
+                    vehicle.handle_collisions(vehicles[j], dt)
+            for other in self.objects:
+                vehicle.handle_collisions(other, dt)
+
+
+def _maybe_touching(vehicles: list[Any], dt: float) -> np.ndarray:
+    """Pairs (i, j) that ``vehicles[i]._is_colliding(vehicles[j], dt)`` does not rule out at its first line:
+    centre distance <= (diagonal_i + diagonal_j) / 2 + speed_i * dt. |speed| and 1 um of margin make the
+    test wider than that one, never narrower."""
+    positions = np.array([v.position for v in vehicles], dtype=float)
+    half_diagonals = np.array([v.diagonal for v in vehicles], dtype=float) / 2
+    reach = np.abs(np.array([v.speed for v in vehicles], dtype=float)) * dt
+    distance = np.sqrt(((positions[:, None, :] - positions[None, :, :]) ** 2).sum(-1))
+    return distance <= half_diagonals[:, None] + half_diagonals[None, :] + reach[:, None] + 1e-6
 
 
 def engine_types(engine: str) -> tuple[type[StraightLane], type[Road]]:
