@@ -1,15 +1,21 @@
-"""highway-env made faster without changing what it computes: lane coordinates memoised within a frame.
+"""highway-env made faster without changing what it computes: lane projections remembered within a frame,
+and no collision check for vehicle pairs too far apart to touch.
 
 Where the time goes (cProfile, 400 expert steps, main at 3c9ff98): ``Road.neighbour_vehicles`` is about 30 %
 of an env step on the train suite and on longest6. Every vehicle's IDM / MOBIL asks for its neighbours
 on a lane, and each ask projects every other vehicle onto that lane and its connected segments
 (``StraightLane.local_coordinates``: 480k-560k calls per 400 steps, 24 % of the step on its own). Within
-one simulator frame no vehicle moves, so the same (lane, position) is projected again and again.
+one simulator frame no vehicle moves, so the same (lane, position) is projected again and again. Next,
+``Road.step`` checks every vehicle pair for a collision (``_is_colliding``, ~10 %), nearly all of them
+ruled out by its first line, a distance test.
 
-``MemoStraightLane`` remembers each projection by the position's exact bytes, so a repeat returns the very
-floats the first computation gave (bit-identical behaviour, checked by ``tests/test_env_digests.py``);
-``FastRoad`` empties the memo at every frame so it holds one frame's positions at most. Selected by
-``env.highway.engine: fast`` (the default); ``plain`` is highway-env as shipped, the digests' reference.
+- ``MemoStraightLane`` remembers each projection by the position's exact bytes, so a repeat returns the
+  very floats the first computation gave;
+- ``FastRoad`` empties the memos every frame (they hold one frame's positions at most) and asks
+  ``handle_collisions`` only for the pairs a wider, vectorised form of that distance test keeps.
+Both keep behaviour bit-identical (``tests/test_env_digests.py``). Selected by ``env.highway.engine: fast``
+(the default); ``plain`` is highway-env as shipped, the digests' reference and ``benchmarks/env_speed.py``'s
+baseline.
 """
 
 from __future__ import annotations
