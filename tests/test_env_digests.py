@@ -8,6 +8,8 @@ never re-recorded to make the test pass.
 """
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from clear.envs import make_env
 from clear.envs.behaviour_digest import episode_digest, expert_policy, random_policy
@@ -80,3 +82,32 @@ def test_an_unknown_engine_is_refused_naming_its_key():
 
     with pytest.raises(ConfigError, match=r"config key 'highway.engine': must be one of fast, plain, got 'turbo'"):
         make_env_config(highway={"engine": "turbo"})
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(-15, 15), st.floats(-6, 6), st.floats(-3.2, 3.2), st.floats(-5, 40)
+        ),  # x, y, heading, speed
+        min_size=2,
+        max_size=8,
+    ),
+    st.sampled_from([0.1, 0.2]),
+)
+def test_the_collision_prefilter_keeps_every_pair_highway_env_would_examine(vehicles, dt):
+    """A pair FastRoad.step skips must be one whose _is_colliding returns "no contact" at its first line."""
+    import numpy as np
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from clear.envs.fast_highway import _maybe_touching
+
+    road = Road(RoadNetwork.straight_road_network(2))
+    cars = [Vehicle(road, np.array([x, y]), heading, speed) for x, y, heading, speed in vehicles]
+    near = _maybe_touching(cars, dt)
+    for i, car in enumerate(cars):
+        for j in range(i + 1, len(cars)):
+            if not near[i, j]:
+                intersecting, will_intersect, transition = car._is_colliding(cars[j], dt)
+                assert not intersecting and not will_intersect and not np.any(transition), (i, j)
