@@ -185,8 +185,12 @@ class PretrainRecipe:
     def run(self) -> None:
         cfg = self.config
         assert self.stage is not None
-        loop_config = {"config": cfg, "run_id": self.tracker.run_id, "identity": self.identity}
-        loop_config["dataset_hash"] = self.manifest["config_hash"]
+        loop_config = {
+            "config": cfg,
+            "run_id": self.tracker.run_id,
+            "identity": self.identity,
+            "dataset_hash": self.manifest["config_hash"],
+        }
         result = fit_learner_group(train_loop_per_worker, loop_config, cfg.learner_group(), self.stage)
         self.final = export_checkpoint_file(result, CHECKPOINT_FILE, self.stage.folder, "pretraining")
         self.tracker.log_artifact(self.final, artifact_path="checkpoints")

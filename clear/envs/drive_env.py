@@ -46,8 +46,9 @@ class HighwayBackendConfig:
     max_vehicles: int = 24  # cap on simulated vehicles (cost is O(N^2))
     off_road_margin: float = 0.5  # metres beyond the lane edge (vehicle centre) that count as off-road
     route_deviation_distance: float = 4.0  # metres away from every route lane that end the route (CARLA: 30)
-    # fast: lane projections memoised within a frame (clear.envs.fast_highway), bit-identical to plain:
-    # highway-env as shipped, the reference of tests/test_env_digests.py and of benchmarks/env_speed.py.
+    # fast: lane projections remembered within a frame and no collision check for pairs too far apart
+    # (clear.envs.fast_highway), bit-identical to plain: highway-env as shipped, the reference of
+    # tests/test_env_digests.py and of benchmarks/env_speed.py.
     engine: str = "fast"
     # How fast, not what: the same episodes on either engine, so no stage's identity depends on it.
     IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("engine",)

@@ -67,10 +67,10 @@ class FastRoad(Road):
         vehicles = self.vehicles
         for vehicle in vehicles:
             vehicle.step(dt)
-        near = _maybe_touching(vehicles, dt) if len(vehicles) > 1 else None
+        near = _maybe_touching(vehicles, dt)
         for i, vehicle in enumerate(vehicles):
             for j in range(i + 1, len(vehicles)):
-                if near is not None and near[i, j]:
+                if near[i, j]:
                     vehicle.handle_collisions(vehicles[j], dt)
             for other in self.objects:
                 vehicle.handle_collisions(other, dt)
@@ -80,7 +80,7 @@ def _maybe_touching(vehicles: list[Any], dt: float) -> np.ndarray:
     """Pairs (i, j) that ``vehicles[i]._is_colliding(vehicles[j], dt)`` does not rule out at its first line:
     centre distance <= (diagonal_i + diagonal_j) / 2 + speed_i * dt. |speed| and 1 um of margin make the
     test wider than that one, never narrower."""
-    positions = np.array([v.position for v in vehicles], dtype=float)
+    positions = np.array([v.position for v in vehicles], dtype=float).reshape(-1, 2)  # (N, 2), N may be 0
     half_diagonals = np.array([v.diagonal for v in vehicles], dtype=float) / 2
     reach = np.abs(np.array([v.speed for v in vehicles], dtype=float)) * dt
     distance = np.sqrt(((positions[:, None, :] - positions[None, :, :]) ** 2).sum(-1))
