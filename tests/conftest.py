@@ -13,6 +13,9 @@ import os
 os.environ.setdefault("RAY_AUTH_MODE", "disabled")  # Ray 2.60 enables token auth by default
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+# Ray Train's controller polls its workers every 2 s by default and only then sees that training ended: about
+# 3 s of every learner stage's tail here, over dozens of stages. 0.2 s costs one cheap remote call per poll.
+os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.2")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless pygame rendering
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 
