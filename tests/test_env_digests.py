@@ -52,6 +52,20 @@ def test_episodes_match_the_recorded_digests(suite, route, engine):
     assert type(env.road).__name__ == {"plain": "Road", "fast": "FastRoad"}[engine]  # the engine asked for
 
 
+@pytest.mark.parametrize("suite, route", [("longest6", 2), ("bench2drive", 7)])
+def test_the_camera_off_drives_the_same_episodes_and_only_blanks_the_image(suite, route):
+    """The evaluation's expert row drives without drawing (``highway.camera`` off): rewards, end flags,
+    infos and every other observation key are the camera-on ones; the image is black, of the same shape."""
+    on = make_env(suite=suite, protocol=PROTOCOLS[suite])
+    off = make_env(suite=suite, protocol=PROTOCOLS[suite], highway={"camera": False})
+    run = {"route_id": route, "seed": 1000 + route, "max_steps": MAX_STEPS}
+    without_images = episode_digest(off, expert_policy, **run, images=False)
+    assert without_images == episode_digest(on, expert_policy, **run, images=False)
+    assert episode_digest(off, expert_policy, **run) != episode_digest(on, expert_policy, **run)  # the images differ
+    observation, _ = off.reset(seed=1, options={"route_id": route})
+    assert off.observation_space.contains(observation) and not observation["image"].any()
+
+
 def test_the_digest_sees_a_one_bit_change_and_rejects_what_it_cannot_hash():
     import hashlib
 

@@ -51,17 +51,24 @@ def feed(h: Any, value: Any) -> None:
         raise TypeError(f"behaviour digest: cannot hash a {type(value).__name__} ({value!r})")
 
 
-def episode_digest(env: Any, policy: DigestPolicy, *, route_id: int, seed: int, max_steps: int) -> tuple[str, int]:
+def episode_digest(
+    env: Any, policy: DigestPolicy, *, route_id: int, seed: int, max_steps: int, images: bool = True
+) -> tuple[str, int]:
     """(sha256 of the episode, steps driven): reset with ``seed`` on ``route_id``, then ``policy`` for at
-    most ``max_steps`` steps or until the episode ends."""
+    most ``max_steps`` steps or until the episode ends. ``images=False`` leaves the camera image out of the
+    digest (everything else of each observation stays in)."""
     h = hashlib.sha256()
+
+    def seen(obs: Any) -> Any:
+        return obs if images else {key: value for key, value in obs.items() if key != "image"}
+
     obs, info = env.reset(seed=seed, options={"route_id": route_id})
-    feed(h, (obs, info))
+    feed(h, (seen(obs), info))
     steps = 0
     while steps < max_steps:
         obs, reward, terminated, truncated, info = env.step(policy(env, obs, steps))
         steps += 1
-        feed(h, (obs, reward, terminated, truncated, info))
+        feed(h, (seen(obs), reward, terminated, truncated, info))
         if terminated or truncated:
             break
     return h.hexdigest(), steps

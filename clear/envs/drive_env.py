@@ -50,6 +50,10 @@ class HighwayBackendConfig:
     # (clear.envs.fast_highway), bit-identical to plain: highway-env as shipped, the reference of
     # tests/test_env_digests.py and of benchmarks/env_speed.py.
     engine: str = "fast"
+    # Render the camera image of every observation. Off: an all-black image of the same shape, for a driver
+    # that never looks at it (the evaluation's expert row acts on info["expert_action"]), which saves the
+    # drawing; episodes, rewards and infos are the same either way (tests/test_env_digests.py).
+    camera: bool = True
     # How fast, not what: the same episodes on either engine, so no stage's identity depends on it.
     IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("engine",)
 

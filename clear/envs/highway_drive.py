@@ -318,7 +318,7 @@ class DriveEnv(gym.Env):
         speed_limit = self.geometry.speed_limit_at(self.progress)
         command = self.command()
         return {
-            "image": self.camera.render(self.road, self.ego, self.config.simulation_frequency),
+            "image": self._camera_image(),
             "speed": np.array([self.ego.speed], dtype=np.float32),
             "target_points": route_target_points(
                 self.geometry, self.ego, self.progress, self.config.target_point_distances
@@ -327,6 +327,12 @@ class DriveEnv(gym.Env):
             "speed_limit": np.array([speed_limit], dtype=np.float32),
             "prompt": drive_prompt(self.ego.speed, speed_limit, command),
         }
+
+    def _camera_image(self) -> np.ndarray:
+        """The camera's view, or with ``highway.camera`` off the same-shaped black image (nothing drawn)."""
+        if self.config.highway.camera:
+            return self.camera.render(self.road, self.ego, self.config.simulation_frequency)
+        return np.zeros((self.config.image_height, self.config.image_width, 3), dtype=np.uint8)
 
     def _route(self) -> RouteSpec:
         """The current episode's route; only reset() can set it."""
