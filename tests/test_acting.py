@@ -10,6 +10,7 @@ import torch
 from clear.config import ConfigError, StageInputError, load_config
 from clear.envs import make_env
 from clear.models.acting import (
+    FORWARD_ROWS,
     FrozenVLAPolicy,
     PolicyConfig,
     VectorPolicy,
@@ -58,6 +59,37 @@ def test_policy_acts_on_env_observations_with_a_frozen_vla(vla_and_tokenizer, ac
     commands = policy.env_actions(features, actions)
     assert all(env.action_space.contains(c) for c in commands)
     env.step(commands[0])  # the env accepts what the policy emits
+
+
+def test_an_env_gets_the_same_action_bit_for_bit_whatever_it_is_batched_with(vla_and_tokenizer):
+    """The evaluate stage reuses a row driven on another pool shape: with fixed-shape forwards, each
+    observation's features and deterministic action must not depend on the batch around it."""
+    policy, env = _policy(vla_and_tokenizer, "waypoint")
+    policy.forward_rows = FORWARD_ROWS  # what the evaluate stage sets
+    env.action_space.seed(0)
+    observations = []
+    for seed in range(11):  # varied scenes, speeds and commands: prompts of different lengths
+        obs, _ = env.reset(seed=seed)
+        for _ in range(seed % 3):
+            obs = env.step(env.action_space.sample())[0]
+        observations.append(obs)
+
+    def acted(batch):
+        features = policy.encode(batch)
+        return features, policy.act(features, deterministic=True)[0]
+
+    features, actions = acted(observations)
+    for start, size in ((0, 1), (4, 1), (2, 3), (1, 8), (3, 7), (0, 9)):
+        part, part_actions = acted(observations[start : start + size])
+        for key in (FEATURES, BASE_PLAN):
+            assert torch.equal(part[key], features[key][start : start + size]), (key, start, size)
+        assert torch.equal(part_actions, actions[start : start + size]), (start, size)
+    threads = torch.get_num_threads()  # nor on the thread count (the evaluate stage acts on 1: acting_threads)
+    try:
+        torch.set_num_threads(1 if threads > 1 else 2)
+        assert torch.equal(policy.encode(observations)[FEATURES], features[FEATURES])
+    finally:
+        torch.set_num_threads(threads)
 
 
 @pytest.mark.parametrize("action_space", ["waypoint", "control"])

@@ -16,7 +16,7 @@ structurally: this layer sits below the rollout engine and does not import it.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
@@ -125,8 +125,36 @@ def build_actor_critic(
     )
 
 
+# Samples per VLA forward when the evaluate stage acts (``DrivingVLA.plan(rows=...)``): every forward has
+# this shape, with full-length token rows, so an env's plan, and with the per-sample mean action its
+# episode, is the same bit for bit whichever envs it was batched with (a pool of any shape, either
+# collection mode). That rests on the CPU kernels computing a sample's rows alike wherever it sits in a
+# batch of this shape, which tests/test_acting.py checks for the default VLA. 8: a lane of that pool.
+FORWARD_ROWS = 8
+
+
+def in_fixed_rows(
+    forward: Callable[[dict[str, Tensor]], tuple[Tensor, ...]], inputs: dict[str, Tensor], rows: int
+) -> tuple[Tensor, ...]:
+    """``forward`` over ``inputs`` (batch first) in chunks of exactly ``rows`` samples, the last chunk
+    filled with copies of its last sample; the outputs of the real samples, concatenated."""
+    size = len(next(iter(inputs.values())))
+    outputs = []
+    for start in range(0, size, rows):
+        chunk = {key: value[start : start + rows] for key, value in inputs.items()}
+        fill = rows - len(next(iter(chunk.values())))
+        if fill:
+            chunk = {key: torch.cat([value, value[-1:].expand(fill, *value.shape[1:])]) for key, value in chunk.items()}
+        outputs.append(forward(chunk))
+    return tuple(torch.cat([out[k] for out in outputs])[:size] for k in range(len(outputs[0])))
+
+
 class FrozenVLAPolicy:
     """The finetuned acting policy: frozen VLA features once per step, the actor-critic on top."""
+
+    # None: one forward per batch as given (its last bits depend on the batch; fine for PPO collection and
+    # validation, cheapest for a few envs). The evaluate stage sets FORWARD_ROWS: its rows are reused.
+    forward_rows: int | None = None
 
     def __init__(
         self, vla: DrivingVLA, tokenizer: Any, agent: ActorCritic, config: PolicyConfig, anchors_x: Sequence[float]
@@ -143,13 +171,22 @@ class FrozenVLAPolicy:
 
     @torch.no_grad()
     def encode(self, observations: Sequence[Any]) -> dict[str, Tensor]:
-        output = self.vla.plan(list(observations), self.tokenizer)
+        output = self.vla.plan(list(observations), self.tokenizer, rows=self.forward_rows)
         inputs = policy_inputs(output, self.anchors_x, self.speed_dt, self.config.speed_horizon_s)
         return {key: value.to(self.device) for key, value in inputs.items()}
 
     def act(self, features: dict[str, Tensor], deterministic: bool = False) -> tuple[Tensor, Tensor, Tensor]:
         """(actions, logprobs, values): sampled from the Beta policy, or its mean with ``deterministic``
-        (evaluation drives the mean; the log-prob is that of the mean under the same distribution)."""
+        (evaluation drives the mean; the log-prob is that of the mean under the same distribution). The
+        mean is computed one sample at a time (the actor-critic is a small MLP; a row's bits in a batched
+        matmul depend on its position in the batch), so with the VLA's fixed-shape plan an env gets the
+        same action whatever it is batched with. A draw is batched as it is."""
+        if deterministic and self.forward_rows is not None:
+            action, logprob, value = in_fixed_rows(lambda one: self._act(one, True), features, rows=1)
+            return action, logprob, value
+        return self._act(features, deterministic)
+
+    def _act(self, features: dict[str, Tensor], deterministic: bool) -> tuple[Tensor, Tensor, Tensor]:
         agent = self.agent
         if self.config.action_space == "waypoint":
             assert isinstance(agent, ResidualWaypointActorCritic), "action_space 'waypoint' needs the residual agent"

@@ -151,10 +151,32 @@ class DrivingVLA(nn.Module):
         return preprocess(observations, tokenizer, self.spec, **labels)
 
     @torch.no_grad()
-    def plan(self, observations: Sequence[Mapping[str, Any]], tokenizer) -> VLAOutput:
-        """RL-time inference: frozen, no language path, on the model's device."""
+    def plan(self, observations: Sequence[Mapping[str, Any]], tokenizer, rows: int | None = None) -> VLAOutput:
+        """RL-time inference: frozen, no language path, on the model's device.
+
+        ``rows``: run every forward on exactly this many samples of full-length token rows (the last sample
+        repeated to fill the last forward), so each sample's outputs are bit-identical however many other
+        observations it is batched with. CPU kernels pick their blocking by the matrix shapes, and the
+        last bits of a sample's plan then depend on the batch around it (~1e-6 m here); a policy acting on
+        plans (``clear.models.acting.FrozenVLAPolicy``) would otherwise drive differently on another pool
+        shape. None: one forward of the batch as it is, padded to its longest prompt.
+        """
         device = next(self.parameters()).device
-        return self(self.preprocess(observations, tokenizer).to(device), compute_language=False)
+        if rows is None:
+            return self(self.preprocess(observations, tokenizer).to(device), compute_language=False)
+        observations = list(observations)
+        outputs = []
+        for start in range(0, len(observations), rows):
+            chunk = observations[start : start + rows]
+            chunk += [chunk[-1]] * (rows - len(chunk))
+            batch = self.preprocess(chunk, tokenizer, full_length=True).to(device)
+            outputs.append(self(batch, compute_language=False))
+        kept = len(observations)
+        return VLAOutput(
+            h=torch.cat([out.h for out in outputs])[:kept],
+            path=torch.cat([out.path for out in outputs])[:kept],
+            speed=torch.cat([out.speed for out in outputs])[:kept],
+        )
 
 
 def configure_trainable(model: DrivingVLA) -> None:

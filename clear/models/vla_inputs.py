@@ -1,6 +1,7 @@
 """Env observations (numpy dicts from ``clear/Drive-v0``) -> VLA input tensors.
 
-Token layout of one sample (right-padded to the longest row of the batch):
+Token layout of one sample (right-padded to the longest row of the batch, or to the longest a prompt may
+make it with ``full_length``):
 
     [<s>] <img> <IMG_CONTEXT> x (num_tiles * tokens_per_tile) </img> <NAV> x num_nav_tokens
     prompt tokens (<= max_prompt_tokens) <PATH_QUERY> x Q <SPEED_QUERY> x Q
@@ -140,11 +141,14 @@ def preprocess(
     path_targets: Any = None,
     speed_targets: Any = None,
     questions: Sequence[str] | None = None,
+    full_length: bool = False,
 ) -> VLABatch:
     """Collate env observations (and optional IL answers / waypoint labels) into a ``VLABatch``.
 
     ``questions`` (IL only, needs ``answers``): text the answer responds to, placed after the action
-    queries (see the module docstring); an empty string means none for that sample.
+    queries (see the module docstring); an empty string means none for that sample. ``full_length``: pad
+    every row to the longest a prompt may make it (``max_prompt_tokens``), not to the batch's longest, so
+    the tensor shapes, and with them the arithmetic, do not depend on the other samples of the batch.
     """
     if not observations:
         raise ValueError("no observations to preprocess")
@@ -193,6 +197,8 @@ def preprocess(
         label_rows.append([IGNORE_INDEX] * len(row) + answer)
         rows.append(row + answer)
     length = max(len(row) for row in rows)
+    if full_length:
+        length = max(length, len(prefix) + spec.max_prompt_tokens + len(queries))
     input_ids = torch.full((len(rows), length), ids.pad, dtype=torch.long)
     attention_mask = torch.zeros((len(rows), length), dtype=torch.long)
     labels = torch.full((len(rows), length), IGNORE_INDEX, dtype=torch.long)
