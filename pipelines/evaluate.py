@@ -7,7 +7,8 @@ under the leaderboard protocol (CARLA LB2.0 rules, ``clear.envs.protocol``), act
 Beta mean). The episode runner drives the jobs on a simulator pool (``simulators.backend``: "ray", the
 sim-tagged actors, or "local", in this process); one pool per (policy, suite), since a pool's envs drive
 one suite in one action space. A job's reset seed is ``derive_seed(seed, seed_index, route_id)``, so every
-policy meets the same traffic on the same route and seed, which the paired comparison relies on.
+policy meets the same traffic on the same route and seed, which the paired comparison relies on. A row
+driven before on this runs_root is reused and named in the table (``clear.eval.row_cache``).
 
 The numbers, tables and plots are ``clear.eval.report``'s (routes are the unit; every policy minus the
 ``baseline`` row with the paired bootstrap CI over routes). Open loop (Table 3's layout): L2 at 1/2/3 s and
@@ -29,9 +30,11 @@ import json
 import logging
 import sys
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar
+
+import torch
 
 from clear.cluster import ClusterConfig, connect, shutdown
 from clear.config import (
@@ -64,8 +67,9 @@ from clear.eval.report import (
     write_summary,
     write_tables,
 )
+from clear.eval.row_cache import RowCache, RowKey, row_key
 from clear.eval.videos import VideoConfig, check_video_kinds, compose_route_videos, record_routes
-from clear.models.acting import FrozenVLAPolicy
+from clear.models.acting import FORWARD_ROWS, FrozenVLAPolicy
 from clear.rollout import SimPoolConfig, derive_seed
 from clear.rollout.episode_result import EpisodeResult
 from clear.rollout.episode_runner import EpisodeJob
@@ -110,11 +114,16 @@ class EvaluateConfig:
     # Driving settings; a finetuned policy's must match (checked). suite, protocol and action_space are set
     # per pool: each suite in turn, the leaderboard protocol, and the action space the policy acts in.
     env: DriveEnvConfig = field(default_factory=DriveEnvConfig)
+    # Two simulator actors (both cores step envs) of 8 envs in 2 groups: a lane is 8 envs, one VLA forward of
+    # clear.models.acting.FORWARD_ROWS samples, while the other lane steps.
     simulators: SimPoolConfig = field(
-        default_factory=lambda: SimPoolConfig(num_actors=1, envs_per_actor=4, groups_per_actor=2, autoreset=False)
+        default_factory=lambda: SimPoolConfig(num_actors=2, envs_per_actor=8, groups_per_actor=2, autoreset=False)
     )
     # How the runner steps the pool: "sync" lanes or "completion" (drive whichever envs are ready).
     collection: CollectionConfig = field(default_factory=CollectionConfig)
+    # torch threads of this process (the policies' forwards) beside Ray simulator actors on the other cores
+    # (2 beside 2 actors on 2 cores: 1.4x slower, benchmarks/eval_throughput.py); backend local: torch's own.
+    acting_threads: int = 1
     open_loop: OpenLoopConfig = field(default_factory=OpenLoopConfig)
     video: VideoConfig = field(default_factory=VideoConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
@@ -122,12 +131,19 @@ class EvaluateConfig:
     # Identity: the policies' checkpoint *contents* and the open-loop dataset's content hash are inputs
     # (their paths are not); the pool's shape and the collection mode only change how fast the same seeded
     # episodes are driven (a deterministic policy's result depends on route, seed and policy only).
-    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = ("policies", "open_loop.data_dir", "simulators", "collection")
+    # acting_threads: the same bits on any thread count (tests/test_acting.py)
+    IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = (
+        "policies",
+        "open_loop.data_dir",
+        "simulators",
+        "collection",
+        "acting_threads",
+    )
 
     def validate(self) -> None:
         self.policies = dict(check_policy_rows(self.policies, self.baseline))
         check_suites(self.suites)
-        check(self, "seeds", ge=1)
+        check(self, "seeds", "acting_threads", ge=1)
         check(self, "seed", ge=0)
         if self.route_limit is not None:  # null: every route
             check(self, "route_limit", ge=1)
@@ -191,8 +207,12 @@ class EvaluateRecipe:
         self.identity = ""
         self.files: dict[str, Path] = {}  # what run() wrote (tables, plots, videos, summary.json)
         self.owns_ray = False
+        self.threads_before: int | None = None  # torch threads before setup
         self.tracker = Tracker(config.tracking)
         self.kinds: dict[str, str] = {}  # label -> il | finetuned | expert
+        self.envs: dict[str, DriveEnvConfig] = {}  # label -> the env its policy drives in
+        self.inputs: dict[str, str] = {}  # what the identity hashed: each row's checkpoint digest
+        self.reused: dict[str, dict[str, dict[str, Any]]] = {}  # label -> suite -> who drove the reused row
         self.manifest: dict[str, Any] | None = None  # the open-loop dataset's
         self.results: list[EpisodeResult] = []
         self.simulator_nodes: set[str] = set()  # Ray node ids of the simulator actors ("local" in-process)
@@ -206,14 +226,16 @@ class EvaluateRecipe:
         for source in sources.values():
             if source != EXPERT:
                 ensure_local(source, cfg.runs_root)
-        self.kinds, vlas = check_sources(sources, cfg.env, cfg.il_speed_horizon_s)
+        checked = check_sources(sources, cfg.env, cfg.il_speed_horizon_s)
+        self.kinds, self.envs = checked.kinds, checked.envs
         check_video_kinds(cfg.video, self.kinds)
         if cfg.open_loop.enabled and any(kind != EXPERT for kind in self.kinds.values()):
-            self.manifest = check_open_loop_dataset(cfg.open_loop, vlas)
+            self.manifest = check_open_loop_dataset(cfg.open_loop, checked.vlas)
         probe_tracking(cfg.tracking)  # an unreachable tracking server fails here, before any work
         if cfg.finetune_run_id is not None:
             check_finetune_run(self.tracker, cfg.finetune_run_id, cfg.learning_curve_metric)
-        self.identity = stage_identity("evaluate", cfg, self._input_hashes())
+        self.inputs = self._input_hashes()
+        self.identity = stage_identity("evaluate", cfg, self.inputs)
         return self.identity
 
     def _input_hashes(self) -> dict[str, str]:
@@ -239,6 +261,8 @@ class EvaluateRecipe:
 
     def setup(self) -> None:
         if self.config.simulators.backend == "ray":
+            self.threads_before = torch.get_num_threads()  # restored in cleanup: an in-process stage leaves none
+            torch.set_num_threads(self.config.acting_threads)
             self.owns_ray = connect(self.config.cluster)
             check_shared_storage({"runs_root": self.config.runs_root})
 
@@ -247,13 +271,30 @@ class EvaluateRecipe:
         cfg = self.config
         assert self.stage is not None
         jobs = {suite: self._jobs(suite) for suite in cfg.suites}
-        progress = EpisodeProgress(len(cfg.policies) * sum(len(j) for j in jobs.values()))
+        # Each (row, suite) driven before with the same checkpoint, env, routes and seeds is reused.
+        rows = RowCache(cfg.runs_root, refresh=self.options.force)
+        keys = {(label, suite): self._row_key(label, suite, jobs[suite]) for label in cfg.policies for suite in jobs}
+        found = {(label, suite): rows.load(key, jobs[suite], label) for (label, suite), key in keys.items()}
+        progress = EpisodeProgress(sum(len(jobs[suite]) for (_, suite), row in found.items() if row is None))
         open_loop: dict[str, dict[str, float]] = {}
         with tempfile.TemporaryDirectory(prefix="evaluate-video-") as record_dir:
             for label, source in cfg.policies.items():
                 assert source is not None
-                loaded = load_acting_policy(source, cfg.env, il_speed_horizon_s=cfg.il_speed_horizon_s)
+                records = bool(cfg.video.routes) and label in cfg.video.policies
+                needs_model = records or (self.manifest is not None and self.kinds[label] != EXPERT)
+                if not needs_model and all(found[label, suite] is not None for suite in cfg.suites):
+                    loaded = None  # every row reused, no open-loop numbers or video: no model to load
+                else:
+                    loaded = load_acting_policy(source, cfg.env, il_speed_horizon_s=cfg.il_speed_horizon_s)
+                    if isinstance(loaded.policy, FrozenVLAPolicy):  # a row's episodes: the same on any pool
+                        loaded.policy.forward_rows = FORWARD_ROWS
                 for suite in cfg.suites:
+                    reused = found[label, suite]
+                    if reused is not None:
+                        self.results += reused.results
+                        self.reused.setdefault(label, {})[suite] = reused.driven_by
+                        continue
+                    assert loaded is not None
                     results, placement = drive_suite(
                         label,
                         loaded,
@@ -264,11 +305,14 @@ class EvaluateRecipe:
                         cfg.collection,
                         progress.callback(label),
                     )
+                    rows.save(keys[label, suite], results, self.tracker.run_id, self.identity)
                     self.results += results
                     self.simulator_nodes.update(placement)
-                if self.manifest is not None and loaded.has_vla:
+                if loaded is not None and self.manifest is not None and loaded.has_vla:
                     open_loop[label] = self._open_loop(loaded)
-                if cfg.video.routes and label in cfg.video.policies:
+                if loaded is not None and records:
+                    if isinstance(loaded.policy, FrozenVLAPolicy):  # one env replayed: batch-1 forwards, 8x cheaper
+                        loaded.policy.forward_rows = None
                     record_routes(cfg.video, label, loaded, record_dir, cfg.episode_seed)
                 del loaded  # one policy's models in memory at a time
             videos = []
@@ -285,6 +329,10 @@ class EvaluateRecipe:
             for route_id in cfg.route_ids(suite)
         ]
 
+    def _row_key(self, label: str, suite: str, jobs: list[EpisodeJob]) -> RowKey:
+        env = replace(self.envs[label], suite=suite, protocol=self.config.protocol)  # as drive_suite drives it
+        return row_key(self.inputs[f"policy.{label}"], self.kinds[label], env, self.config.il_speed_horizon_s, jobs)
+
     def _open_loop(self, loaded: LoadedPolicy) -> dict[str, float]:
         vla = loaded.policy
         assert isinstance(vla, FrozenVLAPolicy) and self.manifest is not None  # has_vla: the IL plan or a finetuned one
@@ -297,7 +345,8 @@ class EvaluateRecipe:
         modes = {label: MODES[kind] for label, kind in self.kinds.items()}
         summaries = closed_loop_summaries(self.results, list(cfg.policies), cfg.suites)
         differences = baseline_differences(self.results, list(cfg.policies), cfg.suites, cfg.baseline)
-        files = write_tables(folder, self.results, modes, summaries, differences, open_loop, cfg.open_loop.horizons)
+        horizons = cfg.open_loop.horizons
+        files = write_tables(folder, self.results, modes, summaries, differences, open_loop, horizons, self.reused)
         curve = (
             []
             if cfg.finetune_run_id is None
@@ -305,7 +354,9 @@ class EvaluateRecipe:
         )
         files.update(write_plots(folder, summaries, curve, cfg.learning_curve_metric, cfg.finetune_run_id))
         files.update({f"video_{video.stem}": video for video in videos})
-        write_summary(folder, files, self.tracker.run_id, modes, summaries, differences, open_loop)
+        write_summary(folder, files, self.tracker.run_id, modes, summaries, differences, open_loop, self.reused)
+        reused = [f"{label}:{suite}" for label, suites in self.reused.items() for suite in suites]
+        self.tracker.set_tag("reused_rows", ",".join(reused) or "none")
         log_report(self.tracker, folder, summaries, differences, open_loop, files, self.simulator_nodes)
         self.files = files
 
@@ -322,6 +373,9 @@ class EvaluateRecipe:
         if self.owns_ray:
             shutdown()
             self.owns_ray = False
+        if self.threads_before is not None:
+            torch.set_num_threads(self.threads_before)
+            self.threads_before = None
 
 
 def read_summary(result: StageResult) -> dict[str, Any]:

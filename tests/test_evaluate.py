@@ -461,6 +461,52 @@ def test_video_stacks_the_plan_and_the_corrected_waypoints(evaluated):
         assert red[panel].any() and yellow[panel].any()
 
 
+def test_rows_driven_before_are_reused_and_named_and_force_or_damage_drives_them_again(inputs, tmp_path, monkeypatch):
+    """A second evaluation with another CLEAR policy drives only that row: IL and the expert, same
+    checkpoints, env, routes and seeds, come from the first run's rows, and its table says so."""
+    import pipelines.evaluate as evaluate_stage
+    from clear.eval.row_cache import ROWS_FOLDER
+    from clear.runs.stages import StageOptions
+
+    driven: list[str] = []
+    drive_suite = evaluate_stage.drive_suite
+
+    def counted(label, *args, **kwargs):
+        driven.append(label)
+        return drive_suite(label, *args, **kwargs)
+
+    monkeypatch.setattr(evaluate_stage, "drive_suite", counted)
+    quick = ["suites=[bench2drive]", "route_limit=2", "seeds=1", "simulators.backend=local", "video.routes=[]"]
+    quick += ["open_loop.enabled=false"]
+
+    def evaluate(*extra, force=False):
+        driven.clear()
+        config = load_config(EvaluateConfig, DEFAULT_CONFIG, _overrides(inputs, tmp_path, *quick, *extra))
+        return read_summary(run_stage(EvaluateRecipe(config, StageOptions(force=force))))
+
+    first = evaluate()
+    assert sorted(driven) == ["CLEAR", "IL", "expert"] and first["reused_rows"] == {}
+    second = evaluate(f"policies.CLEAR={inputs['control']}")
+    assert driven == ["CLEAR"]  # IL and the expert were not driven again
+    assert set(second["reused_rows"]) == {"IL", "expert"}
+    assert second["reused_rows"]["IL"]["bench2drive"]["evaluate_run_id"] == first["run_id"]
+    for label in ("IL", "expert"):
+        assert second["closed_loop"][label] == first["closed_loop"][label], label
+    table = Path(second["artifacts"]["closed_loop_md"]).read_text()
+    assert "Reused rows" in table and "IL on bench2drive" in table and "CLEAR on" not in table
+    episodes = {(r.policy, r.route_id, r.seed) for r in read_csv(second["artifacts"]["results"])}
+    assert len(episodes) == 3 * 2 and {p for p, _, _ in episodes} == {"IL", "CLEAR", "expert"}
+
+    assert evaluate(f"policies.CLEAR={inputs['control']}", force=True)["reused_rows"] == {}  # --force: all driven
+    assert sorted(driven) == ["CLEAR", "IL", "expert"]
+    rows = tmp_path / "runs" / ROWS_FOLDER
+    il_row = next(path for path in rows.iterdir() if '"kind": "il"' in path.read_text())
+    il_row.write_text(il_row.read_text()[:100])  # a damaged row file is driven again, and replaced
+    third = evaluate("baseline=null")  # another evaluate identity, the first run's rows
+    assert driven == ["IL"] and set(third["reused_rows"]) == {"CLEAR", "expert"}
+    assert third["closed_loop"]["IL"] == first["closed_loop"]["IL"]  # the same episodes, driven again
+
+
 def test_expert_row_on_sim_tagged_ray_actors(ray_cluster, inputs, tmp_path):
     """The default backend: the episodes run on the simulator-tagged node; a table without a baseline."""
     overrides = _overrides(

@@ -139,12 +139,15 @@ def read_source(source: str) -> tuple[str, dict | None]:
 
 
 def policy_env_config(kind: str, payload: dict | None, env_config: DriveEnvConfig) -> DriveEnvConfig:
-    """``env_config`` in the action space the policy acts in (everything else unchanged)."""
+    """``env_config`` in the action space the policy acts in; for the expert on highway-env, without drawing
+    the camera image it never looks at (the same episodes, cheaper). Everything else unchanged."""
     if kind == "finetuned":
         assert payload is not None
         action_space = str(payload.get("env", {}).get("action_space", env_config.action_space))
     else:  # the IL plan is a waypoint command; the expert drives the evaluation's default, waypoints
         action_space = "waypoint"
+    if kind == EXPERT and env_config.backend == "highway":
+        return replace(env_config, action_space=action_space, highway=replace(env_config.highway, camera=False))
     return replace(env_config, action_space=action_space)
 
 
@@ -237,19 +240,24 @@ def check_policy_rows(policies: dict[str, str | None], baseline: str | None) -> 
     return rows
 
 
-def check_sources(
-    policies: dict[str, str], env_config: DriveEnvConfig, il_speed_horizon_s: float
-) -> tuple[dict[str, str], dict[str, tuple[str, dict]]]:
-    """``check_source`` for every row: (label -> kind, label -> (source, its VLA's checkpoint payload)).
-    A refused source names its row as well as its file."""
-    kinds: dict[str, str] = {}
-    vlas: dict[str, tuple[str, dict]] = {}
+@dataclass(frozen=True)
+class CheckedSources:
+    """What ``check_sources`` found, per row label."""
+
+    kinds: dict[str, str]  # il | finetuned | expert
+    vlas: dict[str, tuple[str, dict]]  # (source, its VLA's checkpoint payload), rows with a VLA only
+    envs: dict[str, DriveEnvConfig]  # the env each row drives in (policy_env_config)
+
+
+def check_sources(policies: dict[str, str], env_config: DriveEnvConfig, il_speed_horizon_s: float) -> CheckedSources:
+    """``check_source`` for every row. A refused source names its row as well as its file."""
+    checked = CheckedSources({}, {}, {})
     for label, source in policies.items():
         try:
-            kind, payload, _ = check_source(source, env_config, il_speed_horizon_s)
+            kind, payload, env = check_source(source, env_config, il_speed_horizon_s)
         except StageInputError as error:
             raise StageInputError(f"policies.{label}: {error}") from None
-        kinds[label] = kind
+        checked.kinds[label], checked.envs[label] = kind, env
         if payload is not None:
-            vlas[label] = (source, payload["vla"] if kind == "finetuned" else payload)
-    return kinds, vlas
+            checked.vlas[label] = (source, payload["vla"] if kind == "finetuned" else payload)
+    return checked

@@ -37,6 +37,7 @@ log = logging.getLogger("clear.evaluate")
 LABEL_PATTERN = re.compile(r"^[A-Za-z0-9_.-]+$")  # a policy's label names MLflow metrics and files
 Summaries = dict[str, dict[str, dict[str, Any]]]  # label -> suite -> ``summarize`` (plus the DS CI)
 OpenLoop = Mapping[str, Mapping[str, float]]  # label -> open-loop metric -> value
+Reused = Mapping[str, Mapping[str, Mapping[str, Any]]]  # label -> suite -> who drove the row (clear.eval.row_cache)
 
 
 def closed_loop_summaries(results: Sequence[EpisodeResult], labels: Sequence[str], suites: Sequence[str]) -> Summaries:
@@ -79,13 +80,14 @@ def write_tables(
     differences: Sequence[Difference],
     open_loop: OpenLoop,
     horizons: Sequence[float],
+    reused: Reused | None = None,
 ) -> dict[str, Path]:
-    """episodes.csv and the tables (closed loop; differences and open loop when there are any)."""
+    """episodes.csv and the tables (closed loop, with a line naming the reused rows; differences and open
+    loop when there are any)."""
+    closed_loop = closed_loop_markdown(summaries, modes) + reused_rows_markdown(reused or {})
     files: dict[str, Path] = {
         "results": write_csv(folder / "results" / "episodes.csv", list(results)),
-        "closed_loop_md": write_text_atomic(
-            folder / "tables" / "closed_loop.md", closed_loop_markdown(summaries, modes)
-        ),
+        "closed_loop_md": write_text_atomic(folder / "tables" / "closed_loop.md", closed_loop),
         "closed_loop_csv": write_csv_rows(folder / "tables" / "closed_loop.csv", closed_loop_rows(summaries, modes)),
     }
     if differences:
@@ -101,6 +103,22 @@ def write_tables(
             folder / "tables" / "open_loop.csv", open_loop_rows(open_loop, horizons)
         )
     return files
+
+
+def reused_rows_markdown(reused: Reused) -> str:
+    """One line naming each reused row and the evaluate run that drove it ("" when none was reused)."""
+    if not reused:
+        return ""
+    parts = [
+        f"{label} on {suite} (evaluate run {str(driven.get('evaluate_run_id'))[:8]})"
+        for label, suites in reused.items()
+        for suite, driven in suites.items()
+    ]
+    return (
+        "\nReused rows (driven before with the same checkpoint, env, routes and seeds, not driven again): "
+        + "; ".join(parts)
+        + ".\n"
+    )
 
 
 def write_plots(
@@ -133,6 +151,7 @@ def write_summary(
     summaries: Summaries,
     differences: Sequence[Difference],
     open_loop: OpenLoop,
+    reused: Reused | None = None,
 ) -> dict[str, Any]:
     """summary.json (what full.py and ablate.py read back), added to ``files`` as ``summary_json``."""
     artifacts = {name: str(path) for name, path in files.items()}
@@ -143,6 +162,7 @@ def write_summary(
         "closed_loop": summaries,
         "differences": difference_rows(differences),
         "open_loop": dict(open_loop),
+        "reused_rows": {label: dict(suites) for label, suites in (reused or {}).items()},
         "artifacts": artifacts,
     }
     files["summary_json"] = write_json_atomic(folder / "summary.json", summary)

@@ -12,9 +12,9 @@ seeds: 3
 route_limit: null
 runs_root: runs
 simulators:
-  num_actors: 1
-  envs_per_actor: 4     # the VLA runs once per step batched over these envs
-  groups_per_actor: 2   # two lanes: one group steps while the VLA acts for the other
+  num_actors: 2         # both cores step envs; the VLA's forwards run here on one thread (acting_threads)
+  envs_per_actor: 8     # a lane (one group of each actor) is 8 envs: one VLA forward of 8 samples
+  groups_per_actor: 2   # two lanes: one steps while the VLA acts for the other
   autoreset: false      # the episode runner resets each env for its next job
 open_loop:
   enabled: true
