@@ -30,7 +30,6 @@ bench_environment()
 
 import argparse  # noqa: E402
 import logging  # noqa: E402
-import os  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
@@ -43,8 +42,8 @@ import ray  # noqa: E402
 from _sim_compare import PHASES, TARGET_OVERHEAD_PCT, calibrate, measure_pool_vs_raw  # noqa: E402
 from _sim_cpu import CONTENDED_FOREIGN_CORES, _progress, measure_raw_suite, with_retries  # noqa: E402
 
-from clear.benchmarking import emit, json_stdout, machine_info  # noqa: E402
-from clear.cluster import ClusterConfig, connect, shutdown  # noqa: E402
+from clear.benchmarking import connect_fresh_local_ray, emit, json_stdout, machine_info  # noqa: E402
+from clear.cluster import ClusterConfig, shutdown  # noqa: E402
 from clear.envs import DriveEnvConfig, make_env_config  # noqa: E402
 from clear.envs.routes import SUITES  # noqa: E402
 
@@ -164,17 +163,7 @@ def main(argv: list[str] | None = None) -> dict:
     # 2./3. pool vs raw processes
     comparisons: dict = {}
     _progress("starting embedded Ray")
-    # With address=None, ray.init() joins the cluster recorded in /tmp/ray/ray_current_cluster if one is
-    # alive (e.g. a test session running beside this benchmark); RAY_ADDRESS=local forces a fresh one.
-    previous_address = os.environ.get("RAY_ADDRESS")
-    os.environ["RAY_ADDRESS"] = "local"
-    try:
-        connect(cluster_config)
-    finally:
-        if previous_address is None:
-            os.environ.pop("RAY_ADDRESS", None)
-        else:
-            os.environ["RAY_ADDRESS"] = previous_address
+    connect_fresh_local_ray(cluster_config)
     try:
         result["config"]["cluster"]["ray_resources"] = {
             key: v for key, v in ray.cluster_resources().items() if not key.startswith("node:")

@@ -109,6 +109,23 @@ def ideal_rate(
     return cores / per_sample
 
 
+def connect_fresh_local_ray(cluster_config: Any) -> None:
+    """``clear.cluster.connection.connect`` to a new embedded Ray, never one found running: with
+    address=None, ray.init() joins the cluster recorded in /tmp/ray/ray_current_cluster if it is alive
+    (e.g. a test session beside the benchmark); RAY_ADDRESS=local forces a fresh one."""
+    from clear.cluster.connection import connect
+
+    previous_address = os.environ.get("RAY_ADDRESS")
+    os.environ["RAY_ADDRESS"] = "local"
+    try:
+        connect(cluster_config)
+    finally:
+        if previous_address is None:
+            os.environ.pop("RAY_ADDRESS", None)
+        else:
+            os.environ["RAY_ADDRESS"] = previous_address
+
+
 def progress(benchmark: str, message: str) -> None:
     """One progress line on stderr (stdout is reserved for the JSON object)."""
     print(f"[{benchmark} {time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)

@@ -148,6 +148,20 @@ def test_env_speed_quick_drives_bit_identical_episodes_on_both_engines():
     assert result["identical"] is True
 
 
+def test_eval_throughput_quick_times_both_paths_on_the_same_jobs():
+    result = _run_json("eval_throughput.py", "--quick", "--backend", "local")
+    assert result["setup"]["quick"] is True and result["setup"]["backend"] == "local"
+    assert result["setup"]["suites"] == ["bench2drive"]  # longest6's ~1000-step episodes only at full size
+    for path in ("old", "new"):
+        for row in ("IL", "expert"):
+            cell = result["paths"][path][row]["bench2drive"]
+            assert cell["episodes"] == 1 and cell["env_steps"] > 0 and cell["seconds"] > 0, (path, row)
+    old_expert, new_expert = (result["paths"][p]["expert"]["bench2drive"] for p in ("old", "new"))
+    assert old_expert["env_steps"] == new_expert["env_steps"]  # the expert drives the same episode without a camera
+    assert result["identical"] == (result["episodes_differing"] == 0) and result["episodes_differing"] <= 1  # IL's
+    assert result["speedup"] > 0 and result["full_suite_minutes"] is None  # no extrapolation from one suite
+
+
 def test_scale_sim_quick_runs_through_the_pool_with_resets():
     result = _run_json("scale_sim.py", "--quick", "--obs", "tiny", timeout=240)
     assert sorted(result["runs"]) == ["4_tiny_completion", "4_tiny_sync"]  # both modes, one run
