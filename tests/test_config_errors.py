@@ -411,3 +411,11 @@ def test_configs_bound_one_key_per_message_in_the_check_wording():
         ClusterConfig(local_resources={"sim": 1, "learner": 1, "node:10.0.0.7": -1}).validate()
     with pytest.raises(ConfigError, match=r"^config key 'threshold': must be > 0 and <= 1, got 1\.5$"):
         PreemptionConfig(threshold=1.5).validate()
+
+
+def test_a_mapping_where_a_path_belongs_is_one_line_naming_the_entry():
+    # Found by test_config_properties: "policies.0.b=1" made policies["0"] a mapping, and Path() raised TypeError.
+    with pytest.raises(ConfigError, match=r"^config key 'policies\.0': must be a checkpoint path, 'expert' or null"):
+        load_config(EvaluateConfig, evaluate.DEFAULT_CONFIG, ["policies.0.b=1"])
+    with pytest.raises(ConfigError, match=r"^config key 'finetune\.env\.carla\.route_files\.x': must be a route file"):
+        load_config(FullConfig, full.DEFAULT_CONFIG, ["finetune.env.carla.route_files.x.b=1"])

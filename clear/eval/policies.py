@@ -230,6 +230,10 @@ def check_policy_rows(policies: dict[str, str | None], baseline: str | None) -> 
                 f"config key 'policies.{label}': a label may hold letters, digits, '_', '.', '-' only "
                 "(it names metrics and files)"
             )
+        if not isinstance(source, str):  # an override like policies.x.y=1 makes a mapping of it
+            raise ConfigError(
+                f"config key 'policies.{label}': must be a checkpoint path, {EXPERT!r} or null, got {source!r}"
+            )
         if source != EXPERT:  # existence is checked at setup: in full.py an earlier stage writes it
             rows[label] = str(Path(source).resolve())
     if baseline is not None and baseline not in rows:

@@ -51,6 +51,9 @@ class CarlaBackendConfig:
             )
         check(self, "camera_fov", "route_resolution", "route_deviation_distance", "seconds_per_metre", gt=0)
         check(self, "initial_seconds", "background_vehicles", ge=0)
+        for suite, route_file in self.route_files.items():
+            if not isinstance(route_file, str) or not route_file.strip():
+                raise ConfigError(f"config key 'route_files.{suite}': must be a route file path, got {route_file!r}")
         if len(self.camera_position) != 3:
             raise ConfigError(f"config key 'camera_position': must be x, y, z, got {self.camera_position}")
 
