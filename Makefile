@@ -6,6 +6,11 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 # CPU torch first, pinned, so no multi-GB CUDA build is pulled in as a dependency.
 TORCH_SPEC ?= torch==2.13.0
+# Test workers (pytest-xdist, whole modules per worker). Most tests wait on process start-ups (Ray, MLflow,
+# whole pipelines), so two workers overlap those waits on 2 cores; tests/conftest.py puts the longest modules
+# first and makes the session's shared results once for both. TEST_WORKERS=0: serial.
+TEST_WORKERS ?= 2
+PARALLEL := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadscope --no-loadscope-reorder)
 
 .PHONY: install chromium postgresql run demo test test-fast lint bench clean
 
@@ -39,12 +44,12 @@ postgresql:
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends postgresql-15 >/dev/null; }
 
 test: install chromium postgresql
-	SDL_VIDEODRIVER=dummy $(PY) -m pytest -q --durations=25 $(ARGS)
+	SDL_VIDEODRIVER=dummy $(PY) -m pytest -q --durations=25 $(PARALLEL) $(ARGS)
 
 # For local work: everything but the tests that start real services (a token-auth Ray head, MLflow
 # servers, PostgreSQL, Chromium, moto's S3). make test and CI run those too.
 test-fast: install
-	SDL_VIDEODRIVER=dummy $(PY) -m pytest -q --durations=25 -m "not service" $(ARGS)
+	SDL_VIDEODRIVER=dummy $(PY) -m pytest -q --durations=25 $(PARALLEL) -m "not service" $(ARGS)
 
 # Lint, format check and type check; .ci/run runs it beside the tests.
 lint: install

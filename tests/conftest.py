@@ -20,9 +20,10 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless pygame rendering
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 
 import json  # noqa: E402
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
-from collections.abc import Iterator  # noqa: E402
+from collections.abc import Callable, Iterator  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
@@ -31,6 +32,52 @@ import pytest  # noqa: E402
 from shared_runs import TINY_PIPELINE, TINY_PREP, TinyPipeline, TinyPrep, stage_where  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+
+# -- parallel runs (make test: pytest-xdist, --dist loadscope) --------------------------------------------
+# A worker is handed whole modules, so module fixtures are made once. Most of the suite waits on process
+# start-ups, so two workers overlap those waits on 2 cores. The modules that take minutes go first (longest
+# first), so no worker starts one near the end while the other is idle; the rest keep their order.
+# (loadgroup's xdist_group marks would be simpler, but pytest-xdist 3.8 cannot apply them under pytest 9.2,
+# whose node ids no longer read the attribute xdist rewrites.)
+LONGEST_MODULES_FIRST = (
+    "tests/test_stage_identity.py",  # makes the session's tiny pipeline (shared_once) and reruns it
+    "tests/test_services.py",
+    "tests/test_finetune.py",
+    "tests/test_evaluate.py",
+    "tests/test_benchmarks.py",
+    "tests/test_sim_pool.py",
+    "tests/test_mlflow_postgres.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {module: index for index, module in enumerate(LONGEST_MODULES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))  # stable
+
+
+def shared_once(tmp_path_factory: pytest.TempPathFactory, name: str, make: Callable[[Path], None]) -> Path:
+    """A session result in a folder made by ``make`` once per test run: in a serial run a fresh temp folder;
+    under xdist every worker runs session fixtures, so the first one makes it in the run's shared temp
+    folder (under a file lock) and the others wait for it and read it. A failed ``make`` leaves no folder."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        folder = tmp_path_factory.mktemp(name)
+        make(folder)
+        return folder
+    from filelock import FileLock
+
+    folder = tmp_path_factory.getbasetemp().parent / name
+    done = folder.with_suffix(".done")
+    with FileLock(folder.with_suffix(".lock")):
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)  # what a failed attempt of another worker left
+            folder.mkdir()
+            try:
+                make(folder)
+            except BaseException:
+                shutil.rmtree(folder, ignore_errors=True)
+                raise
+            done.touch()
+    return folder
 
 
 def _free_port() -> int:
@@ -108,23 +155,32 @@ def tiny_prep(ray_cluster, tmp_path_factory) -> TinyPrep:
     from clear.runs.recipe import run_stage
     from pipelines.prep import DEFAULT_CONFIG, PrepConfig, PrepRecipe
 
-    root = tmp_path_factory.mktemp("tiny_prep")
-    result = run_stage(PrepRecipe(load_config(PrepConfig, DEFAULT_CONFIG, [*stage_where(root), *TINY_PREP])))
-    return TinyPrep(root, result.folder, read_manifest(result.folder))
+    def make(root: Path) -> None:
+        result = run_stage(PrepRecipe(load_config(PrepConfig, DEFAULT_CONFIG, [*stage_where(root), *TINY_PREP])))
+        (root.parent / f"{root.name}.dataset").write_text(str(result.folder))  # beside it, like the pipeline's stdout
+
+    root = shared_once(tmp_path_factory, "tiny_prep", make)
+    folder = Path((root.parent / f"{root.name}.dataset").read_text())
+    return TinyPrep(root, folder, read_manifest(folder))
 
 
 @pytest.fixture(scope="session")
 def tiny_pipeline(tmp_path_factory) -> TinyPipeline:
     """``TINY_PIPELINE`` run once as its own process (its own embedded Ray, like ``make run``)."""
-    root = tmp_path_factory.mktemp("tiny_pipeline")
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "pipelines/full.py"), *TINY_PIPELINE],
-        cwd=root,
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env={**os.environ, "RAY_AUTH_MODE": "disabled", "SDL_VIDEODRIVER": "dummy"},
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    summary, _ = json.JSONDecoder().raw_decode(proc.stdout[proc.stdout.index("{") :])
-    return TinyPipeline(root, TINY_PIPELINE, summary, proc.stdout)
+
+    def make(root: Path) -> None:
+        proc = subprocess.run(
+            [sys.executable, str(ROOT / "pipelines/full.py"), *TINY_PIPELINE],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=600,
+            env={**os.environ, "RAY_AUTH_MODE": "disabled", "SDL_VIDEODRIVER": "dummy"},
+        )
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        (root.parent / f"{root.name}.stdout").write_text(proc.stdout)  # beside it: the run's folder stays its own
+
+    root = shared_once(tmp_path_factory, "tiny_pipeline", make)
+    stdout = (root.parent / f"{root.name}.stdout").read_text()
+    summary, _ = json.JSONDecoder().raw_decode(stdout[stdout.index("{") :])
+    return TinyPipeline(root, TINY_PIPELINE, summary, stdout)
