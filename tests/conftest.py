@@ -55,29 +55,32 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))  # stable
 
 
-def shared_once(tmp_path_factory: pytest.TempPathFactory, name: str, make: Callable[[Path], None]) -> Path:
-    """A session result in a folder made by ``make`` once per test run: in a serial run a fresh temp folder;
-    under xdist every worker runs session fixtures, so the first one makes it in the run's shared temp
-    folder (under a file lock) and the others wait for it and read it. A failed ``make`` leaves no folder."""
+def shared_once(tmp_path_factory: pytest.TempPathFactory, name: str, make: Callable[[Path], str]) -> tuple[Path, str]:
+    """A session result made once per test run: (its folder, the text ``make(folder)`` returned). In a serial
+    run the folder is a fresh temp folder. Under xdist every worker runs session fixtures, so the first one
+    makes it in the run's shared temp folder under a file lock and writes the text beside it last (its file
+    says the folder is whole); the others wait for it and read both. A failed ``make`` there leaves nothing."""
     if "PYTEST_XDIST_WORKER" not in os.environ:
         folder = tmp_path_factory.mktemp(name)
-        make(folder)
-        return folder
+        return folder, make(folder)
     from filelock import FileLock
 
+    from clear.atomic import atomic_output
+
     folder = tmp_path_factory.getbasetemp().parent / name
-    done = folder.with_suffix(".done")
+    made = folder.with_suffix(".made")
     with FileLock(folder.with_suffix(".lock")):
-        if not done.exists():
+        if not made.exists():
             shutil.rmtree(folder, ignore_errors=True)  # what a failed attempt of another worker left
             folder.mkdir()
             try:
-                make(folder)
+                text = make(folder)
             except BaseException:
                 shutil.rmtree(folder, ignore_errors=True)
                 raise
-            done.touch()
-    return folder
+            with atomic_output(made) as partial:  # whole or absent, even if this worker dies here
+                partial.write_text(text)
+        return folder, made.read_text()
 
 
 def _free_port() -> int:
@@ -155,20 +158,19 @@ def tiny_prep(ray_cluster, tmp_path_factory) -> TinyPrep:
     from clear.runs.recipe import run_stage
     from pipelines.prep import DEFAULT_CONFIG, PrepConfig, PrepRecipe
 
-    def make(root: Path) -> None:
+    def make(root: Path) -> str:
         result = run_stage(PrepRecipe(load_config(PrepConfig, DEFAULT_CONFIG, [*stage_where(root), *TINY_PREP])))
-        (root.parent / f"{root.name}.dataset").write_text(str(result.folder))  # beside it, like the pipeline's stdout
+        return str(result.folder)
 
-    root = shared_once(tmp_path_factory, "tiny_prep", make)
-    folder = Path((root.parent / f"{root.name}.dataset").read_text())
-    return TinyPrep(root, folder, read_manifest(folder))
+    root, dataset = shared_once(tmp_path_factory, "tiny_prep", make)
+    return TinyPrep(root, Path(dataset), read_manifest(Path(dataset)))
 
 
 @pytest.fixture(scope="session")
 def tiny_pipeline(tmp_path_factory) -> TinyPipeline:
     """``TINY_PIPELINE`` run once as its own process (its own embedded Ray, like ``make run``)."""
 
-    def make(root: Path) -> None:
+    def make(root: Path) -> str:
         proc = subprocess.run(
             [sys.executable, str(ROOT / "pipelines/full.py"), *TINY_PIPELINE],
             cwd=root,
@@ -178,9 +180,8 @@ def tiny_pipeline(tmp_path_factory) -> TinyPipeline:
             env={**os.environ, "RAY_AUTH_MODE": "disabled", "SDL_VIDEODRIVER": "dummy"},
         )
         assert proc.returncode == 0, proc.stderr[-3000:]
-        (root.parent / f"{root.name}.stdout").write_text(proc.stdout)  # beside it: the run's folder stays its own
+        return proc.stdout
 
-    root = shared_once(tmp_path_factory, "tiny_pipeline", make)
-    stdout = (root.parent / f"{root.name}.stdout").read_text()
+    root, stdout = shared_once(tmp_path_factory, "tiny_pipeline", make)
     summary, _ = json.JSONDecoder().raw_decode(stdout[stdout.index("{") :])
     return TinyPipeline(root, TINY_PIPELINE, summary, stdout)
