@@ -106,6 +106,8 @@ def replay(config: FinetuneConfig, trace: dict) -> dict:
     ]
     with mp.get_context("spawn").Pool(actors) as pool:
         units = pool.map(_replay_worker, jobs)
+        pool.close()  # workers leave on their sentinel; the with's terminate() then has nothing to kill
+        pool.join()
     steps = sum(u["steps"] for u in units)
     return {
         "processes": actors,

@@ -164,3 +164,29 @@ def test_privileged_state_matches_the_road_the_expert_drives_on():
         if terminated or truncated:
             break
     assert seen_lead > 0  # the drive had traffic ahead, so the lead branch was checked
+
+
+def test_a_process_that_rendered_the_camera_still_dies_on_sigterm():
+    # SDL's video init would catch SIGTERM and never act on it: `ray stop` or Pool.terminate() then
+    # waits forever on a simulator. Run in a fresh process so SDL is initialised by clear itself.
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    script = (
+        "from clear.envs import make_env\n"
+        "env = make_env(suite='train', route_id=0)\n"
+        "env.reset(seed=0)\n"
+        "print('rendered', flush=True)\n"
+        "import time; time.sleep(60)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "SDL_NO_SIGNAL_HANDLERS"}
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, env=env, text=True)
+    try:
+        assert child.stdout.readline().strip() == "rendered"
+        child.send_signal(signal.SIGTERM)
+        assert child.wait(timeout=20) == -signal.SIGTERM
+    finally:
+        child.kill()
+        child.wait()

@@ -13,6 +13,10 @@ import os
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+# SDL's video init otherwise installs C handlers that turn SIGINT/SIGTERM into a quit event nobody reads:
+# a simulator process that had rendered once then outlived `ray stop`, a preemption or Pool.terminate()
+# (a CI run hung 10 minutes joining one).
+os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
 
 import numpy as np  # noqa: E402
 import pygame  # noqa: E402
