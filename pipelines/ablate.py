@@ -36,7 +36,6 @@ import json
 import logging
 import math
 import shlex
-import subprocess
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -47,6 +46,7 @@ from typing import Any, ClassVar
 from clear.atomic import write_json_atomic
 from clear.cluster import connect, shutdown
 from clear.config import ConfigError, parse_stage_command, stage_main, to_dict, validate_section
+from clear.eval import heldout_log
 from clear.eval.ablation import (
     ABLATION_METRICS,
     ArmRun,
@@ -65,6 +65,7 @@ from clear.eval.ablation_report import (
 from clear.eval.policies import EXPERT
 from clear.rollout.episode_result import read_csv
 from clear.runs.identity import stage_identity
+from clear.runs.provenance import REPO_ROOT, git_commit
 from clear.runs.recipe import run_stage
 from clear.runs.stages import StageOptions, StageRun
 from clear.runs.store import scrub
@@ -75,7 +76,6 @@ from pipelines.full import STAGES, FullConfig, add_force_argument, check_forced,
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "ablate.yaml"
 ABLATIONS = ("action_space", "scaling", "reproduce")
-REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 @dataclass
@@ -164,6 +164,8 @@ def run_ablation(
         for seed in range(config.ablation.seeds):
             arm_finetune_config(config, arm, seed, config.finetune.pretrain_checkpoint)
     probe_tracking(config.tracking)
+    # Which held-out log lines this run adds: counted before its first drive (the record cites them).
+    provenance["heldout_log_lines_before"] = len(heldout_log.read(config.evaluate.heldout_log))
     # Validated: from here on the stages log their progress (episodes done / total, ETA) at INFO.
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     tracker = Tracker(config.tracking)
@@ -238,21 +240,6 @@ def run_ablation(
     return summary
 
 
-def git_commit(root: Path = REPO_ROOT) -> str:
-    """``git rev-parse HEAD`` plus "-dirty" when ``git status --porcelain`` lists anything; "unknown (...)"
-    without git or outside a checkout (a Ray job's working-dir copy has no .git)."""
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True, timeout=30
-        ).stdout.strip()
-        changes = subprocess.run(
-            ["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True, check=True, timeout=30
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError) as error:
-        return f"unknown ({type(error).__name__})"
-    return head + ("-dirty" if changes else "")
-
-
 def command_provenance(argv: Sequence[str] | None) -> dict[str, Any]:
     """The command as typed (``argv``: its arguments; None: this process's), its commit and start time.
     Taken before any work, so the commit is the code that ran and not "dirty" from the results it writes."""
@@ -264,7 +251,7 @@ def command_provenance(argv: Sequence[str] | None) -> dict[str, Any]:
     started = time.time()
     return {
         "command": shlex.join(["python", script, *args]),
-        "commit": git_commit(),
+        "commit": git_commit(ignore=[heldout_log.DEFAULT_PATH]),
         "started": utc_timestamp(started),
         "started_unix": started,
     }

@@ -17,6 +17,10 @@ the collision rate of each VLA's speed waypoints on the prep dataset's held-out 
 (``finetune_run_id``); one video per ``video.routes`` entry shows the VLA plan and the residual-corrected
 waypoints (``clear.eval.videos``).
 
+Every (policy, suite) driven here, not reused, appends one line to ``heldout_log`` (default
+``results/heldout_log.jsonl``, committed: ``clear.eval.heldout_log``), so the count of looks at the held-out
+suites behind a verdict is on record.
+
 Everything lands atomically under ``<runs_root>/evaluate/<identity>/`` (``clear.runs.stages``: a
 rerun of the same policies and settings reuses it) and in the stage's MLflow run; the closed-loop Markdown
 table is printed at the end.
@@ -47,6 +51,8 @@ from clear.config import (
 )
 from clear.envs import route_count
 from clear.envs.drive_env import DriveEnvConfig
+from clear.eval import heldout_log
+from clear.eval.aggregate import summarize
 from clear.eval.closed_loop import (
     HELD_OUT_SUITES,
     PROTOCOL,
@@ -75,11 +81,12 @@ from clear.rollout.episode_result import EpisodeResult
 from clear.rollout.episode_runner import EpisodeJob
 from clear.rollout.stepper import CollectionConfig
 from clear.runs.identity import identity_config, stage_identity
-from clear.runs.job_paths import resolve_stage_paths
+from clear.runs.job_paths import check_job_paths, resolve_stage_paths
+from clear.runs.provenance import REPO_ROOT, git_commit
 from clear.runs.recipe import StageOutputs, add_force_flag, run_stage
 from clear.runs.shared_storage import check_shared_storage
 from clear.runs.stages import StageOptions, StageResult, StageRun
-from clear.runs.store import ensure_local
+from clear.runs.store import ensure_local, is_store_uri
 from clear.runs.tracking import Tracker, TrackingConfig, probe_tracking
 
 log = logging.getLogger("clear.evaluate")
@@ -111,6 +118,9 @@ class EvaluateConfig:
     # training routes; clear/eval/validation.py). "episode/driving_score" plots training episodes instead.
     learning_curve_metric: str = "val/driving_score"
     runs_root: str = "runs"  # outputs go to <runs_root>/evaluate/<identity>/ (latest: the last finished one)
+    # One line per held-out drive (clear/eval/heldout_log.py); relative to the current directory, which for
+    # `make run` and the reproduction is the checkout, where the file is committed. In a Ray job: absolute.
+    heldout_log: str = heldout_log.DEFAULT_PATH
     # Driving settings; a finetuned policy's must match (checked). suite, protocol and action_space are set
     # per pool: each suite in turn, the leaderboard protocol, and the action space the policy acts in.
     env: DriveEnvConfig = field(default_factory=DriveEnvConfig)
@@ -131,9 +141,11 @@ class EvaluateConfig:
     # Identity: the policies' checkpoint *contents* and the open-loop dataset's content hash are inputs
     # (their paths are not); the pool's shape and the collection mode only change how fast the same seeded
     # episodes are driven (a deterministic policy's result depends on route, seed and policy only).
-    # acting_threads: the same bits on any thread count (tests/test_acting.py)
+    # acting_threads: the same bits on any thread count (tests/test_acting.py); heldout_log: where drives are
+    # recorded, not what they are
     IDENTITY_EXCLUDE: ClassVar[tuple[str, ...]] = (
         "policies",
+        "heldout_log",
         "open_loop.data_dir",
         "simulators",
         "collection",
@@ -180,7 +192,20 @@ class EvaluateConfig:
         validate_section("video", self.video, self.seeds, self.policies)
         validate_section("cluster", self.cluster)
         validate_section("tracking", self.tracking)
+        self._check_heldout_log()
         resolve_stage_paths(self)
+
+    def _check_heldout_log(self) -> None:
+        log_path = self.heldout_log
+        if not isinstance(log_path, str) or not log_path.strip():
+            raise ConfigError(f"config key 'heldout_log': must be a file path, got {log_path!r}")
+        if is_store_uri(log_path):
+            raise ConfigError(
+                f"config key 'heldout_log': {log_path!r} is an object-store URI; the log is appended under a file "
+                "lock, so it must be a local file or one on a mount every node shares"
+            )
+        check_job_paths({"heldout_log": log_path}, self.tracking.tracking_uri)
+        self.heldout_log = str(Path(log_path).resolve())
 
     def route_ids(self, suite: str) -> list[int]:
         """The suite's routes, or ``route_limit`` of them spread evenly over it: a suite is ordered by
@@ -216,6 +241,7 @@ class EvaluateRecipe:
         self.manifest: dict[str, Any] | None = None  # the open-loop dataset's
         self.results: list[EpisodeResult] = []
         self.simulator_nodes: set[str] = set()  # Ray node ids of the simulator actors ("local" in-process)
+        self.commit = ""  # the code that drives, taken before the first drive (the held-out log's lines)
 
     # -- validate: every input checked before any work ---------------------------------------------------
     def validate(self) -> str:
@@ -260,6 +286,10 @@ class EvaluateRecipe:
         }
 
     def setup(self) -> None:
+        # The log itself is a tracked file the drives append to: it must not make the next run "dirty".
+        log_path = Path(self.config.heldout_log)
+        inside = log_path.is_relative_to(REPO_ROOT)
+        self.commit = git_commit(ignore=[str(log_path.relative_to(REPO_ROOT))] if inside else ())
         if self.config.simulators.backend == "ray":
             self.threads_before = torch.get_num_threads()  # restored in cleanup: an in-process stage leaves none
             torch.set_num_threads(self.config.acting_threads)
@@ -306,6 +336,7 @@ class EvaluateRecipe:
                         progress.callback(label),
                     )
                     rows.save(keys[label, suite], results, self.tracker.run_id, self.identity)
+                    self._log_drive(label, suite, results)
                     self.results += results
                     self.simulator_nodes.update(placement)
                 if loaded is not None and self.manifest is not None and loaded.has_vla:
@@ -328,6 +359,24 @@ class EvaluateRecipe:
             for k in range(cfg.seeds)
             for route_id in cfg.route_ids(suite)
         ]
+
+    def _log_drive(self, label: str, suite: str, results: list[EpisodeResult]) -> None:
+        cfg = self.config  # every suite here is a held-out one (check_suites)
+        drive = heldout_log.drive_entry(
+            commit=self.commit,
+            identity=self.identity,
+            run_id=self.tracker.run_id,
+            suite=suite,
+            policy=label,
+            kind=self.kinds[label],
+            checkpoint=self.inputs[f"policy.{label}"],
+            labels=list(cfg.policies),
+            baseline=cfg.baseline,
+            routes=cfg.route_ids(suite),
+            seeds=cfg.seeds,
+            summary=summarize(results),
+        )
+        heldout_log.append(cfg.heldout_log, drive)
 
     def _row_key(self, label: str, suite: str, jobs: list[EpisodeJob]) -> RowKey:
         env = replace(self.envs[label], suite=suite, protocol=self.config.protocol)  # as drive_suite drives it

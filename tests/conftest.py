@@ -55,6 +55,34 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))  # stable
 
 
+# -- the checkout's held-out log ------------------------------------------------------------------------------
+# results/heldout_log.jsonl is the committed record of every look at the held-out suites (clear/eval/
+# heldout_log.py). A test that drives them must log to its own folder (evaluate's heldout_log key): the run
+# fails if the checkout's log changed, so no test drive can pass as a real one.
+REPO_HELDOUT_LOG = ROOT / "results" / "heldout_log.jsonl"
+_LOG_KEY = pytest.StashKey[tuple[int, int] | None]()
+
+
+def _log_state() -> tuple[int, int] | None:
+    return (REPO_HELDOUT_LOG.stat().st_size, REPO_HELDOUT_LOG.stat().st_mtime_ns) if REPO_HELDOUT_LOG.exists() else None
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    session.config.stash[_LOG_KEY] = _log_state()
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    if hasattr(session.config, "workerinput"):  # xdist workers: the controller checks once, after all of them
+        return
+    if _log_state() != session.config.stash.get(_LOG_KEY, None):
+        session.config.get_terminal_writer().line(
+            f"ERROR: the tests appended to the checkout's {REPO_HELDOUT_LOG.relative_to(ROOT)}; a test that drives "
+            "a held-out suite must set evaluate's heldout_log to its own folder",
+            red=True,
+        )
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
 def shared_once(tmp_path_factory: pytest.TempPathFactory, name: str, make: Callable[[Path], str]) -> tuple[Path, str]:
     """A session result made once per test run: (its folder, the text ``make(folder)`` returned). In a serial
     run the folder is a fresh temp folder. Under xdist every worker runs session fixtures, so the first one

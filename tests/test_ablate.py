@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import subprocess
 from dataclasses import replace
 
 import pytest
@@ -17,7 +19,8 @@ from clear.eval.ablation_arms import arms_of, baseline_arm, check_reproduce, lad
 from clear.eval.ablation_report import reference_arm_runs, report_reproduction
 from clear.eval.aggregate import summarize
 from clear.rollout.episode_result import EpisodeResult
-from pipelines.ablate import DEFAULT_CONFIG, AblateConfig, arm_finetune_config, command_provenance, git_commit, main
+from clear.runs.provenance import git_commit
+from pipelines.ablate import DEFAULT_CONFIG, AblateConfig, arm_finetune_config, command_provenance, main
 
 
 def _config(*overrides: str) -> AblateConfig:
@@ -107,6 +110,25 @@ def test_reference_rows_come_from_the_reference_evaluations_episodes_and_git_is_
     with pytest.raises(ValueError, match="no episodes of \\['CLEAR'\\]"):
         reference_arm_runs(episodes, ("IL", "CLEAR"))
     assert git_commit(tmp_path).startswith("unknown")  # not a checkout: recorded, not fatal
+
+
+def test_the_commit_is_dirty_for_a_changed_file_but_not_for_the_held_out_log_runs_append_to(tmp_path):
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "code.py").write_text("x = 1\n")
+    (tmp_path / "results" / "heldout_log.jsonl").write_text("")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "first")
+    head = git_commit(tmp_path)
+    assert re.fullmatch(r"[0-9a-f]{40}", head)
+    (tmp_path / "results" / "heldout_log.jsonl").write_text('{"suite": "longest6"}\n')
+    assert git_commit(tmp_path) == head + "-dirty"
+    assert git_commit(tmp_path, ignore=["results/heldout_log.jsonl"]) == head
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert git_commit(tmp_path, ignore=["results/heldout_log.jsonl"]) == head + "-dirty"
 
 
 @pytest.mark.parametrize(

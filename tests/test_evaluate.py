@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -19,6 +20,7 @@ from clear.config import ConfigError, StageInputError, load_config, to_dict
 from clear.data.shards import read_manifest, write_manifest, write_shard
 from clear.envs import DriveEnv, make_env, make_env_config
 from clear.envs.expert_driving import OPEN_LOOP_HORIZONS_S, drive_route
+from clear.eval import heldout_log
 from clear.eval.aggregate import paired_difference, summarize
 from clear.eval.policies import ExpertPolicy, VLAPlanPolicy, load_acting_policy
 from clear.eval.report import baseline_differences, closed_loop_summaries
@@ -94,6 +96,7 @@ def _overrides(inputs, root: Path, *extra: str) -> list[str]:
         f"runs_root={root / 'runs'}",
         f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}",
         f"tracking.artifact_root={root / 'art'}",
+        f"heldout_log={root / 'heldout_log.jsonl'}",
         *extra,
     ]
 
@@ -377,6 +380,41 @@ def evaluated(inputs, tmp_path_factory):
     return recipe, read_summary(run_stage(recipe)), root
 
 
+def test_every_held_out_drive_is_one_line_of_the_held_out_log(evaluated):
+    from clear.data.shards import sha256_file
+
+    recipe, summary, root = evaluated
+    lines = heldout_log.read(root / "heldout_log.jsonl")
+    assert [line["policy"] for line in lines] == ["IL", "CLEAR", "expert"]
+    for line in lines:
+        label = line["policy"]
+        assert line["suite"] == "bench2drive" and line["stage"] == "evaluate"
+        assert line["identity"] == recipe.identity and line["mlflow_run_id"] == summary["run_id"]
+        assert line["compared"] == ["IL", "CLEAR", "expert"] and line["baseline"] == "IL"
+        assert line["routes"] == recipe.config.route_ids("bench2drive") and line["evaluation_seeds"] == 2
+        assert line["episodes"] == 4 and line["commit"] == recipe.commit
+        table = summary["closed_loop"][label]["bench2drive"]
+        for key in ("driving_score", "success_rate", "route_completion"):
+            assert line["result"][key] == pytest.approx(table[key]), (label, key)
+    assert lines[0]["checkpoint_sha256"] == sha256_file(Path(recipe.config.policies["IL"]))
+    assert lines[2]["kind"] == "expert" and lines[2]["checkpoint_sha256"] == "expert"
+    assert re.fullmatch(r"[0-9a-f]{40}(-dirty)?|unknown \(\w+\)", recipe.commit)
+
+
+def test_a_damaged_held_out_log_line_is_named_and_a_relative_log_in_a_ray_job_refused(tmp_path, monkeypatch):
+    log = tmp_path / "heldout_log.jsonl"
+    log.write_text('{"suite": "longest6"}\n{"suite": "bench2\n')
+    with pytest.raises(ValueError, match=r"heldout_log.jsonl:2: not a JSON line"):
+        heldout_log.read(log)
+    monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR", '{"metadata": {"job_submission_id": "x"}}')
+    overrides = [f"runs_root={tmp_path / 'runs'}", f"tracking.tracking_uri=sqlite:///{tmp_path / 'm.db'}"]
+    overrides += [f"tracking.artifact_root={tmp_path / 'art'}"]
+    with pytest.raises(ConfigError, match=r"config key 'heldout_log': relative path"):
+        load_config(EvaluateConfig, DEFAULT_CONFIG, overrides)
+    with pytest.raises(ConfigError, match=r"config key 'heldout_log': 's3://b/log.jsonl' is an object-store URI"):
+        load_config(EvaluateConfig, DEFAULT_CONFIG, [*overrides, "heldout_log=s3://b/log.jsonl"])
+
+
 def _flat(values, prefix=""):
     out = {}
     for key, value in values.items():
@@ -479,7 +517,10 @@ def test_rows_driven_before_are_reused_and_named_and_force_or_damage_drives_them
     quick = ["suites=[bench2drive]", "route_limit=2", "seeds=1", "simulators.backend=local", "video.routes=[]"]
     quick += ["open_loop.enabled=false"]
 
+    every_drive: list[str] = []
+
     def evaluate(*extra, force=False):
+        every_drive.extend(driven)
         driven.clear()
         config = load_config(EvaluateConfig, DEFAULT_CONFIG, _overrides(inputs, tmp_path, *quick, *extra))
         return read_summary(run_stage(EvaluateRecipe(config, StageOptions(force=force))))
@@ -505,6 +546,9 @@ def test_rows_driven_before_are_reused_and_named_and_force_or_damage_drives_them
     third = evaluate("baseline=null")  # another evaluate identity, the first run's rows
     assert driven == ["IL"] and set(third["reused_rows"]) == {"CLEAR", "expert"}
     assert third["closed_loop"]["IL"] == first["closed_loop"]["IL"]  # the same episodes, driven again
+    # The held-out log has a line per drive, forced and damaged ones included, and none for a reused row.
+    every_drive.extend(driven)
+    assert [line["policy"] for line in heldout_log.read(tmp_path / "heldout_log.jsonl")] == every_drive
 
 
 def test_expert_row_on_sim_tagged_ray_actors(ray_cluster, inputs, tmp_path):

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from clear.eval import heldout_log
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -71,6 +73,10 @@ def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tiny_pipeline):
     assert set(evaluate["closed_loop"]) == {"IL", "CLEAR", "expert"}
     assert evaluate["modes"]["IL"] != evaluate["modes"]["CLEAR"]
     assert Path(evaluate["artifacts"]["learning_curve_png"]).is_file()
+    # Run in its working directory as `make run` is, it logged each row's held-out drive to results/ there.
+    drives = heldout_log.read(root / "results" / "heldout_log.jsonl")
+    assert [(d["policy"], d["suite"]) for d in drives] == [(p, "bench2drive") for p in ("IL", "CLEAR", "expert")]
+    assert {d["identity"] for d in drives} == {stages["evaluate"]["identity"]}
     stdout = tiny_pipeline.stdout
     assert "| IL" in stdout and "| CLEAR" in stdout and "mlflow ui --backend-store-uri" in stdout
 

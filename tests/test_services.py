@@ -65,7 +65,8 @@ TINY = (  # the budgets of tests/test_main_jobs.py: the whole pipeline in about 
 def job_overrides(out: Path, mlflow_uri: str) -> list[str]:
     """The submitted job's overrides, in one place: tiny budgets, absolute outputs under ``out``,
     the MLflow server, and the driver joining the cluster it was submitted to."""
-    return [*TINY, f"runs_root={out}", f"tracking.tracking_uri={mlflow_uri}", "cluster.address=auto"]
+    where = [f"runs_root={out}", f"evaluate.heldout_log={out / 'heldout_log.jsonl'}"]
+    return [*TINY, *where, f"tracking.tracking_uri={mlflow_uri}", "cluster.address=auto"]
 
 
 def relative_job_overrides(mlflow_uri: str) -> list[str]:

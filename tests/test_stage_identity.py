@@ -363,7 +363,7 @@ CLEAR_ROW_ONLY = (
 
 
 def _full(root: Path, overrides: tuple[str, ...], *extra: str) -> dict:
-    return full.main([*_where(root), *overrides, *extra])
+    return full.main([*_where(root), f"evaluate.heldout_log={root / 'heldout_log.jsonl'}", *overrides, *extra])
 
 
 @pytest.mark.timeout(1200)  # with the session's tiny pipeline (conftest) when this test is its first user

@@ -11,6 +11,7 @@ suites: [longest6, bench2drive]
 seeds: 3
 route_limit: null
 runs_root: runs
+heldout_log: results/heldout_log.jsonl  # one line per held-out drive (committed; absolute in a Ray job)
 simulators:
   num_actors: 2         # both cores step envs; the VLA's forwards run here on one thread (acting_threads)
   envs_per_actor: 8     # a lane (one group of each actor) is 8 envs: one VLA forward of 8 samples
