@@ -12,6 +12,11 @@ with its 95 % bootstrap CI, where a route's value is its mean over training seed
         --variant constant ppo.lr_schedule=constant --variant linear ppo.lr_schedule=linear \\
         --common total_samples=20480 validation.every_samples=0
 
+Each variant's record also holds what sizes a held-out run (issue #25): its seeds x routes matrix of DS
+minus IL's on the same route (``minus_IL_by_seed_and_route``), the crossed two-level interval of that
+difference, its variance components (seed, route, residual) and the smallest difference a held-out design
+of S training seeds x R routes detects at 80 % power with a 95 % interval (``clear.eval.two_level``).
+
 ``--policy NAME PATH [PATH ...]`` drives already finetuned checkpoints instead (one per ``--seeds`` entry,
 in that order), e.g. to compare the runs of an earlier reproduction on another validation family; both
 options may be mixed, and the first one given is the reference arm.
@@ -32,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from clear.cluster.connection import connect  # noqa: E402
 from clear.envs import DriveEnvFactory  # noqa: E402
 from clear.envs.drive_env import DriveEnvConfig  # noqa: E402
+from clear.eval import two_level  # noqa: E402
 from clear.eval.aggregate import paired_difference, summarize  # noqa: E402
 from clear.eval.policies import load_acting_policy  # noqa: E402
 from clear.eval.validation import VALIDATION_PROTOCOL, VALIDATION_SUITE, ValidationConfig  # noqa: E402
@@ -42,6 +48,8 @@ from clear.rollout.local_pool import build_pool  # noqa: E402
 from pipelines import finetune  # noqa: E402
 
 METRICS = {"DS": "driving_score", "RC": "route_completion", "SR": "success_rate"}
+# Held-out designs to size: (training seeds, routes). longest6 has 36 routes, bench2drive 50.
+DESIGNS = {"5 seeds x 36 routes": (5, 36), "5 seeds x 50 routes": (5, 50), "10 seeds x 36 routes": (10, 36)}
 
 
 def relabel(results: Sequence[EpisodeResult], policy: str, seed: int) -> list[EpisodeResult]:
@@ -61,6 +69,33 @@ def drive(source: str, label: str, routes: int, family: str | None = None) -> li
         return EpisodeRunner(pool, loaded.policy, deterministic=True, policy_name=label).run(config.jobs())
     finally:
         pool.close()
+
+
+def design(il: Sequence[EpisodeResult], arm: dict[int, list[EpisodeResult]]) -> dict[str, Any]:
+    """The arm's DS minus IL's per (training seed, route), its interval and what it says about sizing."""
+    il_ds = {r.route_id: r.metrics["driving_score"] for r in il}
+    cells = {
+        (seed, r.route_id): [r.metrics["driving_score"] - il_ds[r.route_id]] for seed, rows in arm.items() for r in rows
+    }
+    matrix = two_level.score_matrix(cells)
+    interval = two_level.crossed_interval(two_level.mean_score, [matrix])
+    out: dict[str, Any] = {
+        "minus_IL_by_seed_and_route": {
+            str(seed): {str(route): round(v, 2) for route, v in zip(matrix.routes, row, strict=True)}
+            for seed, row in zip(matrix.seeds, matrix.values, strict=True)
+        },
+        "minus_IL_DS_two_level": {
+            "mean": round(interval.estimate, 2),
+            "ci": [round(interval.low, 2), round(interval.high, 2)],
+        },
+    }
+    if len(matrix.seeds) >= 2 and len(matrix.routes) >= 2:
+        parts = two_level.variance_components(matrix.values)
+        out["variance_components"] = {"seed": parts.seed, "route": parts.route, "residual": parts.residual}
+        out["detectable_DS_difference_80pct_power"] = {
+            name: round(two_level.detectable_difference(parts, s, r), 2) for name, (s, r) in DESIGNS.items()
+        }
+    return out
 
 
 def difference(a: Sequence[EpisodeResult], b: Sequence[EpisodeResult], metric: str) -> dict[str, float]:
@@ -133,10 +168,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for name, kind, rest in arms:
         pooled: list[EpisodeResult] = []
         per_seed: dict[str, dict[str, float]] = {}
+        by_seed: dict[int, list[EpisodeResult]] = {}
         for seed in args.seeds:
             mine = [r for r in episodes if r.policy == f"{name}_s{seed}"]
             per_seed[str(seed)] = {k: round(summarize(mine)[m], 2) for k, m in METRICS.items()}
             pooled += relabel(mine, name, seed)
+            by_seed[seed] = mine
         groups[name] = pooled
         table = summarize(pooled)
         report["variants"][name] = {
@@ -144,6 +181,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "per_seed": per_seed,
             "mean": {k: round(table[m], 2) for k, m in METRICS.items()},
             "minus_IL_DS": difference(relabel(il, "IL", 0), pooled, "driving_score"),
+            **design(il, by_seed),
         }
         if name != names[0]:
             report["variants"][name][f"minus_{names[0]}_DS"] = difference(groups[names[0]], pooled, "driving_score")

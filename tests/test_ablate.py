@@ -18,6 +18,7 @@ from clear.eval.ablation import ArmRun, ablation_markdown, arm_differences, arm_
 from clear.eval.ablation_arms import arms_of, baseline_arm, check_reproduce, ladder_and_control, run_order
 from clear.eval.ablation_report import reference_arm_runs, report_reproduction
 from clear.eval.aggregate import summarize
+from clear.eval.verdict import VERDICTS
 from clear.rollout.episode_result import EpisodeResult
 from clear.runs.provenance import git_commit
 from pipelines.ablate import DEFAULT_CONFIG, AblateConfig, arm_finetune_config, command_provenance, main
@@ -228,7 +229,9 @@ def test_arm_difference_is_paired_over_routes_with_every_training_seed_pooled():
 
 def test_reproduce_report_writes_the_verdicts_to_out_dir_and_the_parent_folder(tmp_path):
     # The glue from (arm, seed) runs to the three findings, on synthetic episodes: no stage runs.
-    config = _config("ablation.seeds=2", f"reproduction.out_dir={tmp_path / 'results'}")
+    log = tmp_path / "heldout_log.jsonl"
+    config = _config("ablation.seeds=2", f"reproduction.out_dir={tmp_path / 'results'}", f"evaluate.heldout_log={log}")
+    log.write_text("".join(f'{{"suite": "longest6", "n": {n}}}\n' for n in range(3)))
     arms = arms_of("reproduce", config)
     ds = {"10M": 30.0, "40M": 40.0, "100M": 60.0, "control": 50.0, "IL": 20.0, "expert": 90.0}
 
@@ -241,7 +244,7 @@ def test_reproduce_report_writes_the_verdicts_to_out_dir_and_the_parent_folder(t
 
     runs = [ArmRun(a.name, s, episodes(a.name), dict(a.columns)) for a in arms for s in range(2)]
     references = reference_arm_runs(episodes("IL") + episodes("expert"), ("IL", "expert"))
-    provenance = command_provenance(["reproduce", "ablation.seeds=2"])
+    provenance = command_provenance(["reproduce", "ablation.seeds=2"]) | {"heldout_log_lines_before": 1}
     files, metrics, report = report_reproduction(config, arms, runs, references, provenance, tmp_path / "parent")
     record = json.loads((tmp_path / "results" / "reproduction.json").read_text())
     assert (tmp_path / "results" / "reproduction.md").read_text() == files["reproduction_md"].read_text()
@@ -250,6 +253,10 @@ def test_reproduce_report_writes_the_verdicts_to_out_dir_and_the_parent_folder(t
     assert record["arms"]["control"]["finetune"]["policy.action_space"] == "control"
     # DS 65 vs IL's 25 (2.6x), waypoint 65 vs control 55, ladder 35 < 45 < 65 at 1 : 4 : 10; every route
     # differs by the same amount, so each CI is one point, above zero.
-    assert report["holds"] == {"clear_vs_il": True, "action_space": True, "scaling": True}
-    assert metrics == {f"reproduction/{k}/holds": 1.0 for k in ("clear_vs_il", "action_space", "scaling")}
-    assert record["protocol_checks"]["training_seeds_per_arm"]["passed"] is False  # 2 < 3 seeds, said so
+    keys = ("clear_vs_il", "action_space", "scaling")
+    assert report["verdicts"] == record["verdicts"] == {k: "holds" for k in keys}
+    assert metrics == {f"reproduction/{k}/{state}": float(state == "holds") for k in keys for state in VERDICTS}
+    assert record["protocol_checks"]["training_seeds_per_arm"]["passed"] is False  # 2 < 5 seeds, said so
+    # The held-out log's lines since the run started are the ones it drove; the count before is the looks.
+    assert record["heldout_log"]["drives_before"] == 1 and record["heldout_log"]["lines"] == [2, 3]
+    assert "heldout_log_lines_before" not in record

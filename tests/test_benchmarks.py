@@ -188,3 +188,12 @@ def test_scale_sim_runs_a_two_learner_ddp_group():
     assert run["setup"]["simulators"] == 8
     assert result["setup"]["learners"] == 2
     assert 0 < run["rollout_over_ideal"] <= 1.05 and run["ideal_steps_per_s"] > 0
+
+
+def test_bootstrap_coverage_scores_three_intervals_on_the_same_trials():
+    result = _run_json("bootstrap_coverage.py", "--trials", "12", "--replicates", "200", "--routes", "8")
+    assert result["trials"] == 12 and set(result["coverage"]) == {"crossed", "rliable_stratified", "routes_only"}
+    assert all(0.0 <= c <= 1.0 for c in result["coverage"].values())
+    # With a seed effect the crossed interval is the widest: it is the only one that resamples it.
+    widths = result["mean_width"]
+    assert widths["crossed"] > widths["rliable_stratified"] and widths["crossed"] > widths["routes_only"]

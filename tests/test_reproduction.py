@@ -1,17 +1,20 @@
 """The reproduction's findings, verdicts and record (clear/eval/reproduction*.py) on synthetic episodes: no stage runs.
 
-Each case is built so one criterion decides it, and the test says which: a finding that holds, one whose
-CI crosses zero, one that cannot be judged (a suite missing), a ladder out of order or out of ratio."""
+Each case is built so one criterion decides it, and the test says which: a finding that holds, one that
+fails, one whose interval covers zero (inconclusive), one that cannot be judged (a suite missing), SR 0
+against SR 0 (not informative), a ladder out of order or out of ratio."""
 
 from __future__ import annotations
 
 import json
 import math
 
+import numpy as np
 import pytest
 
+from clear.eval import verdict as vd
 from clear.eval.ablation import ArmRun
-from clear.eval.reproduction import action_space, clear_vs_il, criterion, scaling
+from clear.eval.reproduction import action_space, clear_vs_il, scaling
 from clear.eval.reproduction_report import protocol_checks, reproduction_markdown, reproduction_record
 from clear.rollout.episode_result import EpisodeResult
 
@@ -64,65 +67,81 @@ def _clear(shift: float, seeds: int = 3) -> list[dict[str, list[float]]]:
     ]
 
 
-def test_clear_vs_il_holds_when_every_criterion_passes():
+def _states(finding) -> dict[str, str]:
+    return {c.name: c.state for c in finding.criteria}
+
+
+def test_clear_vs_il_holds_when_every_criterion_holds_and_keeps_the_design_in_its_rows():
     finding = clear_vs_il(("CLEAR", _arm("100M", _clear(0.0))), _ref("IL", IL), _ref("expert", EXPERT), SUITES)
     criteria = {c.name: c for c in finding.criteria}
-    assert finding.holds and finding.reasons == []
-    assert criteria["ds_ratio_longest6"].value == pytest.approx((22.5 * 2.2 + 1.0) / 22.5)  # seeds add 0, 1, 2
-    assert criteria["ds_diff_bench2drive"].value == pytest.approx(21.0)
-    assert criteria["ds_diff_ci_low_longest6"].value > 0 and criteria["ds_diff_ci_low_bench2drive"].value > 0
+    assert finding.verdict == vd.HOLDS and finding.reasons == []
     assert set(criteria) == {
-        "ds_ratio_longest6",
+        "ds_diff_longest6",
         "ds_diff_bench2drive",
-        "sr_diff_longest6",
-        "sr_diff_bench2drive",
-        "ds_diff_ci_low_longest6",
-        "ds_diff_ci_low_bench2drive",
+        "ds_ratio_longest6",
+        "sr_not_lower_longest6",
+        "sr_not_lower_bench2drive",
     }
+    # CLEAR - 1.5 x IL on longest6: 0.7 x 22.5 + the seeds' mean offset 1
+    assert criteria["ds_ratio_longest6"].interval.estimate == pytest.approx(0.7 * 22.5 + 1.0)
+    assert criteria["ds_diff_bench2drive"].interval.estimate == pytest.approx(21.0)
+    assert all(c.interval.low > 0 for c in criteria.values() if c.name.startswith("ds_"))
     labels = [r["label"] for r in finding.rows if r["suite"] == "longest6"]
     assert labels == ["IL", "CLEAR", "expert"]  # IL first, the expert ceiling last
-    clear_row = next(r for r in finding.rows if r["label"] == "CLEAR" and r["suite"] == "longest6")
-    assert clear_row["training_seeds"] == [0, 1, 2] and clear_row["samples"] == 100
-    assert clear_row["ds_ci_low"] < clear_row["ds_mean"] < clear_row["ds_ci_high"]
+    row = next(r for r in finding.rows if r["label"] == "CLEAR" and r["suite"] == "longest6")
+    assert row["training_seeds"] == [0, 1, 2] and row["routes"] == 4 and row["evaluation_seeds"] == 2
+    assert row["samples"] == 100 and row["ds_ci_low"] < row["ds_mean"] < row["ds_ci_high"]
+    assert row["ds_per_seed"] == pytest.approx({"0": 49.5, "1": 50.5, "2": 51.5})
+    assert row["ds_iqm_ci"][0] <= row["ds_iqm"] <= row["ds_iqm_ci"][1]
+    il_row = next(r for r in finding.rows if r["label"] == "IL" and r["suite"] == "longest6")
+    assert il_row["training_seeds"] == [] and il_row["ds_per_seed"] == {} and il_row["ds_std"] is None
+    ds = next(d for d in finding.differences if d["suite"] == "longest6" and d["metric"] == "driving_score")
+    assert (
+        ds["probability_of_improvement"] == 1.0 and ds["arm_training_seeds"] == 3 and ds["baseline_training_seeds"] == 1
+    )
     assert finding.notes["expert_is_ceiling"] == {"longest6": True, "bench2drive": True}
 
 
-def test_clear_vs_il_does_not_hold_when_the_ci_of_the_difference_crosses_zero():
-    # Ahead by 1.75x on average, but from one route only: resampled routes often miss it, so the CI's low end
-    # is below zero and only that criterion fails.
+def test_clear_below_il_fails_the_first_finding():
+    worse = [{s: [v - 5.0 - k for v in IL[s]] for s in SUITES} for k in range(3)]
+    finding = clear_vs_il(("CLEAR", _arm("100M", worse)), _ref("IL", IL), None, SUITES)
+    assert finding.verdict == vd.FAILS
+    assert _states(finding)["ds_diff_longest6"] == vd.FAILS and _states(finding)["ds_diff_bench2drive"] == vd.FAILS
+
+
+def test_ahead_on_one_route_only_is_inconclusive_not_a_pass():
+    # Ahead by 1.75x on average, but from one route only: resampled routes often miss it, so the interval
+    # of the difference covers zero.
     clear = [{"longest6": [70.0, 0.0, 0.0, 0.0], "bench2drive": [v + 20.0 for v in IL["bench2drive"]]}] * 3
     runs = [ArmRun("100M", s, _episodes("100M", ds), {"samples": 100}) for s, ds in enumerate(clear)]
     il = _ref("IL", {"longest6": [10.0] * 4, "bench2drive": IL["bench2drive"]})
     finding = clear_vs_il(("CLEAR", runs), il, None, SUITES)
-    failed = [c.name for c in finding.criteria if not c.passed]
-    assert not finding.holds and failed == ["ds_diff_ci_low_longest6"]
-    ratio = next(c for c in finding.criteria if c.name == "ds_ratio_longest6")
-    assert ratio.passed and ratio.value == pytest.approx(1.75)
-    assert "needs > 0" in finding.reasons[0]
+    states = _states(finding)
+    assert finding.verdict == vd.INCONCLUSIVE
+    assert states["ds_diff_longest6"] == vd.INCONCLUSIVE and states["ds_diff_bench2drive"] == vd.HOLDS
+    assert any(r.startswith("ds_diff_longest6: inconclusive, interval [") and "covers 0" in r for r in finding.reasons)
 
 
-def test_a_ratio_below_one_and_a_half_fails_the_first_finding():
-    slower = [{"longest6": [v * 1.2 for v in IL["longest6"]], "bench2drive": [v + 5 for v in IL["bench2drive"]]}] * 3
-    finding = clear_vs_il(("CLEAR", _arm("100M", slower)), _ref("IL", IL), None, SUITES)
-    assert not finding.holds and [c.name for c in finding.criteria if not c.passed] == ["ds_ratio_longest6"]
+def test_sr_zero_against_zero_is_not_informative_and_not_counted():
+    ahead = [{"longest6": [v + 20.0 for v in IL["longest6"]], "bench2drive": [v + 20.0 for v in IL["bench2drive"]]}]
+    finding = clear_vs_il(("CLEAR", _arm("100M", ahead * 3)), _ref("IL", IL), None, SUITES)
+    sr = next(c for c in finding.criteria if c.name == "sr_not_lower_longest6")
+    # Every longest6 DS is below 50, so no episode succeeds for either row: no SR difference could show.
+    assert sr.state == vd.NOT_INFORMATIVE and "every run scored 0" in sr.reason
+    assert _states(finding)["ds_ratio_longest6"] == vd.HOLDS and finding.verdict == vd.HOLDS
 
 
-def test_a_failed_value_is_shown_with_the_digits_that_show_why():
-    # The first real reproduction's ratio, 1.4998: at two decimals its reason read "1.50, needs >= 1.5".
-    failed = criterion("ds_ratio_longest6", 1.4998039772581402, ">= 1.5", lambda v: v >= 1.5)
-    assert not failed.passed and failed.reason == "1.4998, needs >= 1.5"
-
-
-def test_a_finding_that_cannot_be_judged_does_not_hold_and_says_why():
+def test_a_finding_that_cannot_be_judged_is_inconclusive_and_says_why():
     il_longest6_only = _ref("IL", {"longest6": IL["longest6"]})  # bench2drive never evaluated for IL
     finding = clear_vs_il(("CLEAR", _arm("100M", _clear(0.0))), il_longest6_only, None, SUITES)
-    missing = {c.name: c for c in finding.criteria if not c.passed}
-    assert not finding.holds
-    assert set(missing) == {"ds_diff_bench2drive", "sr_diff_bench2drive", "ds_diff_ci_low_bench2drive"}
-    assert all(c.value is None and c.reason.startswith("cannot be judged") for c in missing.values())
+    missing = {c.name: c for c in finding.criteria if c.interval is None}
+    assert finding.verdict == vd.INCONCLUSIVE
+    assert set(missing) == {"ds_diff_bench2drive", "sr_not_lower_bench2drive"}
+    assert all(c.reason.startswith("cannot be judged") for c in missing.values())
     nan_il = ArmRun("IL", 0, tuple(_with_ds(r, math.nan) for r in _ref("IL", IL).results))
-    ratio = next(c for c in clear_vs_il(("CLEAR", _arm("100M", _clear(0.0))), nan_il, None, SUITES).criteria)
-    assert ratio.name == "ds_ratio_longest6" and not ratio.passed and "not a finite number" in ratio.reason
+    judged = clear_vs_il(("CLEAR", _arm("100M", _clear(0.0))), nan_il, None, SUITES)
+    assert judged.verdict == vd.INCONCLUSIVE and _states(judged)["ds_ratio_longest6"] == vd.INCONCLUSIVE
+    assert next(c for c in judged.criteria if c.name == "ds_ratio_longest6").interval is None
 
 
 def _with_ds(result: EpisodeResult, value: float) -> EpisodeResult:
@@ -136,17 +155,23 @@ def _with_ds(result: EpisodeResult, value: float) -> EpisodeResult:
     )
 
 
-def test_action_space_holds_on_a_positive_mean_and_states_whether_its_ci_excludes_zero():
-    waypoint = _arm("100M", [{"longest6": [40.0, 50.0, 45.0, 35.0], "bench2drive": [50.0] * 4}] * 3)
-    control = _arm("control", [{"longest6": [30.0, 45.0, 40.0, 36.0], "bench2drive": [55.0] * 4}] * 3)
+@pytest.mark.parametrize(
+    "waypoint_ds, control_ds, state",
+    [
+        ([40.0, 50.0, 45.0, 35.0], [30.0, 45.0, 40.0, 32.0], vd.HOLDS),  # ahead on every route
+        ([30.0, 45.0, 40.0, 32.0], [40.0, 50.0, 45.0, 35.0], vd.FAILS),
+        ([40.0, 45.0, 44.0, 36.0], [35.0, 50.0, 40.0, 40.0], vd.INCONCLUSIVE),  # +5 -5 +4 -4: a tie
+    ],
+)
+def test_action_space_is_judged_on_the_interval_of_waypoint_minus_control(waypoint_ds, control_ds, state):
+    waypoint = _arm("100M", [{"longest6": waypoint_ds, "bench2drive": [50.0] * 4}] * 3)
+    control = _arm("control", [{"longest6": control_ds, "bench2drive": [55.0] * 4}] * 3)
     finding = action_space(("waypoint", waypoint), ("control", control), _ref("expert", EXPERT), SUITES)
-    assert finding.holds and [c.name for c in finding.criteria] == ["ds_diff_longest6"]
-    assert finding.criteria[0].value == pytest.approx(4.75)  # route differences 10, 5, 5, -1
-    note = finding.notes["ds_diff_longest6"]
-    assert note["ci"][0] <= 4.75 <= note["ci"][1] and note["ci_excludes_zero"] == (note["ci"][0] > 0)
-    assert finding.notes["ds_diff_bench2drive"]["difference"] == pytest.approx(-5.0)  # reported, not judged
-    reverse = action_space(("waypoint", control), ("control", waypoint), None, SUITES)
-    assert not reverse.holds and reverse.criteria[0].value == pytest.approx(-4.75)
+    assert finding.verdict == state and [c.name for c in finding.criteria] == ["ds_diff_longest6"]
+    expected = np.mean(waypoint_ds) - np.mean(control_ds)
+    assert finding.criteria[0].interval.estimate == pytest.approx(expected)
+    beside = finding.notes["ds_diff_bench2drive"]  # reported, not judged
+    assert beside["state"] == vd.FAILS and beside["interval"][0] == pytest.approx(-5.0)
 
 
 def _ladder(means: list[float], samples: list[int]) -> list[tuple[str, list[ArmRun]]]:
@@ -157,21 +182,25 @@ def _ladder(means: list[float], samples: list[int]) -> list[tuple[str, list[ArmR
     ]
 
 
-def test_scaling_holds_only_for_strictly_increasing_ds_at_one_four_ten():
+def test_scaling_needs_every_step_of_the_one_four_ten_ladder_above_zero():
     il, expert = _ref("IL", IL), _ref("expert", EXPERT)
     good = scaling(_ladder([20.0, 30.0, 40.0], [1024, 4096, 10240]), il, expert, SUITES)
-    assert good.holds and good.notes["ds_increasing_bench2drive"]["passed"]
+    assert good.verdict == vd.HOLDS
+    assert [c.name for c in good.criteria] == ["ds_step_10M_to_40M_longest6", "ds_step_40M_to_100M_longest6"]
+    assert good.notes["ds_step_40M_to_100M_bench2drive"]["state"] == vd.HOLDS  # beside, not counted
     assert [p["samples"] for p in good.notes["points"]] == [1024, 4096, 10240]
     assert [r["label"] for r in good.rows if r["suite"] == "longest6"] == ["IL", "10M", "40M", "100M", "expert"]
-    flat = scaling(_ladder([20.0, 30.0, 30.0], [1024, 4096, 10240]), il, expert, SUITES)  # a tie is not an increase
-    assert not flat.holds and [c.name for c in flat.criteria if not c.passed] == ["ds_increasing_longest6"]
+    flat = scaling(_ladder([20.0, 30.0, 30.0], [1024, 4096, 10240]), il, expert, SUITES)  # a tie is no increase
+    assert flat.verdict == vd.INCONCLUSIVE and _states(flat)["ds_step_40M_to_100M_longest6"] == vd.INCONCLUSIVE
+    down = scaling(_ladder([20.0, 30.0, 25.0], [1024, 4096, 10240]), il, expert, SUITES)
+    assert down.verdict == vd.FAILS
     # A tiny ablation.scale rounds every budget up to one batch: the 1 : 4 : 10 ladder is lost, and said so.
     rounded = scaling(_ladder([20.0, 30.0, 40.0], [256, 512, 1024]), il, expert, SUITES)
-    assert not rounded.holds and [c.name for c in rounded.criteria if not c.passed] == ["budget_ratio"]
-    assert rounded.criteria[0].value == [1.0, 2.0, 4.0]
+    assert rounded.verdict == vd.INCONCLUSIVE and rounded.notes["budget_ratios"] == [1.0, 2.0, 4.0]
+    assert all("not in the ratio 1 : 4 : 10" in c.reason for c in rounded.criteria)
 
 
-def test_record_is_strict_json_with_holds_per_finding_and_the_markdown_renders_it():
+def test_record_is_strict_json_with_a_verdict_per_finding_and_the_markdown_renders_it():
     findings = [
         clear_vs_il(("CLEAR", _arm("100M", _clear(0.0))), _ref("IL", IL), _ref("expert", EXPERT), SUITES),
         scaling(_ladder([20.0, 30.0, 30.0], [1024, 4096, 10240]), _ref("IL", IL), None, SUITES),
@@ -182,19 +211,25 @@ def test_record_is_strict_json_with_holds_per_finding_and_the_markdown_renders_i
         "wall_time_s": 12.5,
         "training_seeds": [0],
         "evaluate": {"suites": list(SUITES), "route_limit": 4, "seeds": 2, "seed": 0, "protocol": "leaderboard"},
-        "protocol_checks": protocol_checks(1, SUITES),
+        "protocol_checks": protocol_checks(1, SUITES, 2, 4),
         "pretrain": {"epochs": 8},
     }
     record = reproduction_record(findings, provenance)
-    text = json.dumps(record, allow_nan=False)  # NaN (the references' seed std) was written as null
-    assert json.loads(text)["findings"]["clear_vs_il"]["holds"] is True
-    assert record["findings"]["scaling"]["holds"] is False and record["all_hold"] is False
-    assert record["findings"]["clear_vs_il"]["criteria"]["ds_ratio_longest6"]["passed"] is True
-    assert record["protocol_checks"]["training_seeds_per_arm"]["passed"] is False
+    text = json.dumps(record, allow_nan=False)  # NaN would have been written as null
+    assert json.loads(text)["verdicts"] == {"clear_vs_il": "holds", "scaling": "inconclusive"}
+    criterion = record["findings"]["clear_vs_il"]["criteria"]["ds_ratio_longest6"]
+    assert criterion["state"] == "holds" and criterion["ci"][0] > 0
+    checks = record["protocol_checks"]
+    assert not checks["training_seeds_per_arm"]["passed"] and checks["evaluation_seeds_per_route"]["passed"]
+    assert not checks["full_suites"]["passed"]
     markdown = reproduction_markdown(record)
     assert "Regenerate: `python pipelines/ablate.py reproduce ablation.seeds=1`" in markdown
     assert "## 1. CLEAR vs IL only: **holds**" in markdown
-    assert "## 2. Effect of scaling: 10M / 40M / 100M: **does not hold**" in markdown
-    assert "**protocol not met**: training_seeds_per_arm = 1, needs >= 3" in markdown
-    assert "| ds_increasing_longest6 | 25.00, 35.00, 35.00 | strictly increasing with budget | FAIL |" in markdown
+    assert "## 2. Effect of scaling: 10M / 40M / 100M: **inconclusive**" in markdown
+    assert "**protocol not met**: training_seeds_per_arm = 1, needs >= 5" in markdown
+    assert "**protocol not met**: full_suites = route_limit 4, needs every route (route_limit null)" in markdown
+    assert (
+        "| ds_step_40M_to_100M_longest6 | 100M - 40M DS on longest6 > 0 | 0.00 | [0.0, 0.0] | inconclusive |"
+        in markdown
+    )
     assert "pretrain.epochs=8" in markdown

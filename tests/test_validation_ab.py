@@ -44,3 +44,28 @@ def test_a_policy_arm_needs_one_existing_checkpoint_per_seed(validation_ab, tmp_
     with pytest.raises(SystemExit):
         validation_ab.main(["--vla", str(ckpt), "--seeds", "0"])
     assert "give at least one --variant or --policy" in capsys.readouterr().err
+
+
+def test_design_holds_each_seed_and_route_minus_il_and_sizes_held_out_designs(validation_ab):
+    from clear.rollout.episode_result import EpisodeResult
+
+    def ep(route: int, ds: float, policy: str) -> EpisodeResult:
+        return EpisodeResult("validation", route, None, 0, policy, {"driving_score": ds})
+
+    il = [ep(r, 10.0 * r, "IL") for r in range(3)]
+    arm = {
+        0: [ep(r, 10.0 * r + 5.0, "a_s0") for r in range(3)],
+        1: [ep(r, 10.0 * r + d, "a_s1") for r, d in enumerate((1, 2, 9))],
+    }
+    out = validation_ab.design(il, arm)
+    assert out["minus_IL_by_seed_and_route"] == {
+        "0": {"0": 5.0, "1": 5.0, "2": 5.0},
+        "1": {"0": 1.0, "1": 2.0, "2": 9.0},
+    }
+    assert out["minus_IL_DS_two_level"]["mean"] == pytest.approx(27.0 / 6, abs=0.01)
+    sizes = out["detectable_DS_difference_80pct_power"]
+    assert sizes["10 seeds x 36 routes"] < sizes["5 seeds x 36 routes"] and set(out["variance_components"]) == {
+        "seed",
+        "route",
+        "residual",
+    }

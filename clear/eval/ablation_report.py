@@ -15,10 +15,11 @@ from mlflow.exceptions import MlflowException
 
 from clear.atomic import write_json_atomic, write_text_atomic
 from clear.config import to_dict
-from clear.eval import reproduction, reproduction_report
+from clear.eval import heldout_log, reproduction, reproduction_report
 from clear.eval.ablation import ArmRun, ablation_markdown, arm_differences
 from clear.eval.ablation_arms import REPRODUCE_CONTROL, REPRODUCE_WAYPOINT, Arm, baseline_arm, ladder_and_control
 from clear.eval.tables import write_csv_rows
+from clear.eval.verdict import VERDICTS
 from clear.rollout.episode_result import EpisodeResult
 from clear.runs.tracking import Tracker
 
@@ -81,7 +82,10 @@ def report_reproduction(
         training_seeds=list(range(config.ablation.seeds)),
         evaluate={key: to_dict(config.evaluate)[key] for key in ("suites", "route_limit", "seeds", "seed", "protocol")},
         arms={a.name: {"finetune": dict(a.finetune), **a.columns} for a in arms},
-        protocol_checks=reproduction_report.protocol_checks(config.ablation.seeds, suites),
+        protocol_checks=reproduction_report.protocol_checks(
+            config.ablation.seeds, suites, config.evaluate.seeds, config.evaluate.route_limit
+        ),
+        heldout_log=heldout_drives(config.evaluate.heldout_log, provenance.pop("heldout_log_lines_before", None)),
     )
     record = reproduction_report.reproduction_record(findings, provenance)
     markdown = reproduction_report.reproduction_markdown(record)
@@ -92,13 +96,28 @@ def report_reproduction(
     out = Path(config.reproduction.out_dir).resolve()  # outside the parent's folder: not in its complete marker
     write_text_atomic(out / "reproduction.md", markdown)
     write_json_atomic(out / "reproduction.json", record)
-    metrics = {f"reproduction/{f.key}/holds": float(f.holds) for f in findings}
+    # An MLflow metric per finding and state (1 for the finding's verdict), so a search can filter on it.
+    metrics = {f"reproduction/{f.key}/{state}": float(f.verdict == state) for f in findings for state in VERDICTS}
     report = {
-        "holds": {f.key: f.holds for f in findings},
+        "verdicts": {f.key: f.verdict for f in findings},
         "out_md": str(out / "reproduction.md"),
         "out_json": str(out / "reproduction.json"),
     }
     return files, metrics, report
+
+
+def heldout_drives(log_path: str, lines_before: int | None) -> dict[str, Any]:
+    """The held-out log lines this reproduction drove (those appended since it started) and the count of
+    every drive before them. Rows it reused (``clear.eval.row_cache``) were driven by earlier lines."""
+    total = len(heldout_log.read(log_path))
+    before = total if lines_before is None else lines_before
+    return {
+        "path": log_path,
+        "drives_before": before,
+        "lines": list(range(before + 1, total + 1)),  # 1-based line numbers of this run's drives
+        "note": "rows reused from an earlier run were driven by lines before these; every line is one "
+        "(policy, held-out suite) drive",
+    }
 
 
 def reference_arm_runs(results: Sequence[EpisodeResult], labels: Sequence[str]) -> dict[str, ArmRun]:

@@ -10,20 +10,24 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from clear.eval.ablation import SHORT
-from clear.eval.aggregate import CONFIDENCE, RESAMPLES
-from clear.eval.reproduction import MIN_TRAINING_SEEDS, PRIMARY, SECONDARY, Finding
+from clear.eval import verdict
+from clear.eval.reproduction import MIN_EVALUATION_SEEDS, MIN_TRAINING_SEEDS, PRIMARY, SECONDARY, SHORT, Finding
 from clear.eval.tables import fmt, markdown_table
+from clear.eval.two_level import CONFIDENCE, REPLICATES
 
 METHOD = (
-    "DS / SR / RC: the mean over training seeds of each seed's number (routes are the unit: a route's "
-    "number is its mean over evaluation seeds, the suite's the mean over routes); ± the sample std over "
-    "training seeds. DS 95 % CI: percentile bootstrap over routes ({resamples} resamples, seed 0) of each "
-    "route's DS pooled over every training seed's evaluation episodes. Differences: paired bootstrap over "
-    "routes (`clear.eval.ablation.arm_differences`): per route, the arm's DS pooled over its training "
-    "seeds' episodes (training seeds pooled, each seed weighing the same when each drove the same seeds) "
-    "minus the baseline's, routes resampled with their pair kept together; 95 % percentile CI."
-).format(resamples=f"{RESAMPLES:,}")
+    "The unit is the route. A row's DS / SR / RC: the mean over training seeds and routes of each route's "
+    "mean over its evaluation seeds (± the sample std of the per-seed means; the per-seed DS beside). "
+    "Every interval is a 95 % percentile bootstrap with two levels, crossed ({replicates} replicates, seed 0; "
+    "`clear.eval.two_level.crossed_interval`): each replicate draws the routes once, shared by the arms "
+    "compared (a difference is paired by route), and each arm's training seeds once for all of its routes "
+    "(a seed's effect is shared by its routes). IL and the expert are one model each: only their routes vary. "
+    "IQM: rliable's interquartile mean of the (seed, route) cells; probability of improvement: P(a run of "
+    "the arm beats a run of the baseline on the same route), ties half, averaged over routes (rliable's "
+    "definition). Verdicts: a criterion holds when its interval is above 0, fails when below, is "
+    "inconclusive when it covers 0, and is not informative when every run scored the same; a finding holds "
+    "when all its counted criteria hold, fails when any fails, else inconclusive."
+).format(replicates=f"{REPLICATES:,}")
 
 
 # -- the record -----------------------------------------------------------------------------------------
@@ -38,24 +42,48 @@ def plain(value: Any) -> Any:
     return value
 
 
-def protocol_checks(training_seeds: int, suites: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """The reproduction's own requirements (not a finding's): enough training seeds, both suites."""
+def protocol_checks(
+    training_seeds: int, suites: Sequence[str], evaluation_seeds: int, route_limit: int | None
+) -> dict[str, dict[str, Any]]:
+    """The reproduction's own design requirements (not a finding's): enough training and evaluation seeds,
+    both suites, every route of them."""
     return {
         "training_seeds_per_arm": {
             "value": training_seeds,
             "rule": f">= {MIN_TRAINING_SEEDS}",
             "passed": training_seeds >= MIN_TRAINING_SEEDS,
         },
+        "evaluation_seeds_per_route": {
+            "value": evaluation_seeds,
+            "rule": f">= {MIN_EVALUATION_SEEDS}",
+            "passed": evaluation_seeds >= MIN_EVALUATION_SEEDS,
+        },
         "suites": {
             "value": list(suites),
             "rule": f"{PRIMARY} and {SECONDARY}",
             "passed": PRIMARY in suites and SECONDARY in suites,
         },
+        "full_suites": {
+            "value": "every route" if route_limit is None else f"route_limit {route_limit}",
+            "rule": "every route (route_limit null)",
+            "passed": route_limit is None,
+        },
+    }
+
+
+def _criterion(c: verdict.Criterion) -> dict[str, Any]:
+    interval = c.interval
+    return {
+        "rule": c.rule,
+        "state": c.state,
+        "estimate": None if interval is None else interval.estimate,
+        "ci": None if interval is None else [interval.low, interval.high],
+        "reason": c.reason,
     }
 
 
 def reproduction_record(findings: Sequence[Finding], provenance: Mapping[str, Any]) -> dict[str, Any]:
-    """The JSON payload: provenance (command, commit, times, settings) and each finding with ``holds``."""
+    """The JSON payload: provenance (command, commit, times, settings) and each finding with its ``verdict``."""
     record: dict[str, Any] = dict(provenance)
     record["method"] = METHOD
     record["confidence"] = CONFIDENCE
@@ -63,18 +91,16 @@ def reproduction_record(findings: Sequence[Finding], provenance: Mapping[str, An
         f.key: {
             "title": f.title,
             "claim": f.claim,
-            "holds": f.holds,
+            "verdict": f.verdict,
             "reasons": f.reasons,
-            "criteria": {
-                c.name: {"value": c.value, "rule": c.rule, "passed": c.passed, "reason": c.reason} for c in f.criteria
-            },
+            "criteria": {c.name: _criterion(c) for c in f.criteria},
             "notes": f.notes,
             "rows": f.rows,
             "differences": f.differences,
         }
         for f in findings
     }
-    record["all_hold"] = bool(findings) and all(f.holds for f in findings)
+    record["verdicts"] = {f.key: f.verdict for f in findings}
     return plain(record)
 
 
@@ -92,39 +118,51 @@ def _value(value: Any) -> str:
     return fmt(value)
 
 
+def _per_seed(values: Mapping[str, Any]) -> str:
+    return ", ".join(f"{seed}: {fmt(v, 1)}" for seed, v in values.items()) or "-"
+
+
 def _finding_markdown(number: int, finding: Mapping[str, Any]) -> list[str]:
-    verdict = "**holds**" if finding["holds"] else "**does not hold**"
-    text = [f"## {number}. {finding['title']}: {verdict}", "", finding["claim"], ""]
-    header = ["row", "suite", "training seeds", "samples", "batch", "updates", "DS", "DS 95 % CI", "SR", "RC"]
+    text = [f"## {number}. {finding['title']}: **{finding['verdict']}**", "", finding["claim"], ""]
+    header = ["row", "suite", "routes", "training seeds", "eval seeds", "samples", "batch", "DS", "DS 95 % CI"]
+    header += ["DS IQM [95 % CI]", "DS per training seed", "SR", "RC", "DS (LB2.0 terms)"]
     body = [
         [
             r["label"],
             r["suite"],
-            ", ".join(map(str, r["training_seeds"])) or "-",
+            r["routes"],
+            len(r["training_seeds"]) or "-",
+            r["evaluation_seeds"],
             r["samples"] if r["samples"] is not None else "-",
             r["batch"] if r["batch"] is not None else "-",
-            r["updates"] if r["updates"] is not None else "-",
             _mean_std(r["ds_mean"], r["ds_std"]),
             _ci(r["ds_ci_low"], r["ds_ci_high"]),
+            f"{fmt(r['ds_iqm'], 1)} {_ci(*r['ds_iqm_ci'])}",
+            _per_seed(r["ds_per_seed"]),
             fmt(r["sr_mean"], 1),
             fmt(r["rc_mean"], 1),
+            fmt(r["ds_lb20_mean"], 1),
         ]
         for r in finding["rows"]
     ]
     text += [markdown_table(header, body), ""]
     if finding["differences"]:
-        text += ["Paired differences (arm − baseline), 95 % CI over routes:", ""]
+        text += ["Differences (arm − baseline), paired by route, 95 % two-level interval:", ""]
         body = [
             [d["arm"], d["baseline"], d["suite"], SHORT.get(d["metric"], d["metric"]), fmt(d["difference"], 2)]
-            + [_ci(d["ci_low"], d["ci_high"]), d["routes"]]
+            + [_ci(d["ci_low"], d["ci_high"])]
+            + [f"{fmt(d['probability_of_improvement'], 2)} {_ci(*d['poi_ci'])}" if "poi_ci" in d else "-"]
+            + [d["routes"], f"{d['arm_training_seeds']} / {d['baseline_training_seeds']}", d["evaluation_seeds"]]
             for d in finding["differences"]
         ]
-        text += [markdown_table(["arm", "baseline", "suite", "metric", "difference", "95 % CI", "routes"], body), ""]
+        header = ["arm", "baseline", "suite", "metric", "difference", "95 % CI", "P(improvement) [95 % CI]"]
+        text += [markdown_table([*header, "routes", "training seeds", "eval seeds"], body), ""]
     body = [
-        [name, _value(c["value"]), c["rule"], "pass" if c["passed"] else "FAIL", c["reason"]]
+        [name, c["rule"], fmt(c["estimate"], 2), _ci(*c["ci"]) if c["ci"] else "-", c["state"], c["reason"]]
         for name, c in finding["criteria"].items()
     ]
-    text += ["Criteria:", "", markdown_table(["criterion", "value", "rule", "result", "why"], body), ""]
+    header = ["criterion", "rule", "estimate", "95 % CI", "state", "why"]
+    text += ["Criteria:", "", markdown_table(header, body), ""]
     for key, note in finding["notes"].items():
         text.append(f"- {key}: {_note(note)}")
     return [*text, ""]
@@ -172,10 +210,10 @@ def reproduction_markdown(record: Mapping[str, Any]) -> str:
     text += ["", "## Verdicts", ""]
     findings = record["findings"]
     body = [
-        [f"{i}. {f['title']}", "yes" if f["holds"] else "no", "; ".join(f["reasons"]) or "all criteria pass"]
+        [f"{i}. {f['title']}", f["verdict"], "; ".join(f["reasons"]) or "every criterion holds"]
         for i, f in enumerate(findings.values(), start=1)
     ]
-    text += [markdown_table(["finding", "holds", "why"], body), ""]
+    text += [markdown_table(["finding", "verdict", "why"], body), ""]
     for i, finding in enumerate(findings.values(), start=1):
         text += _finding_markdown(i, finding)
     text += ["## How the numbers are computed", "", record.get("method", METHOD), ""]
