@@ -445,3 +445,14 @@ def test_ppo_update_equals_sb3s_update_written_out_on_the_same_batch_and_weights
     assert moved > 1e-3 and min(clipped) > 0.1  # the update moved the weights, with the clip at work
     assert gap(vf_coef=1.0) < 1e-6
     assert gap(vf_coef=0.5) > 1e-4 and gap(vf_coef=1.0, clip=0.3) > 1e-4  # the comparison can tell a different loss
+
+
+def test_train_gym_collects_until_the_budget_is_reached_as_sb3_does():
+    # SB3's learn() collects rollouts while num_timesteps < total_timesteps: 100 steps of 64 is 2 rollouts.
+    # A floor did one update fewer (97 instead of SB3's 98 at 100,000 steps of 1,024).
+    config = PPOConfig(total_batch=64, minibatch=32, epochs=1)
+    history = train_gym("Pendulum-v1", config, total_timesteps=100, num_envs=2, seed=0)
+    assert len(history.updates) == 2 and history.updates[-1]["global_step"] == 128
+    assert len(train_gym("Pendulum-v1", config, total_timesteps=64, num_envs=2, seed=0).updates) == 1
+    with pytest.raises(ValueError, match="total_timesteps must be at least 1, got 0"):
+        train_gym("Pendulum-v1", config, total_timesteps=0, num_envs=2, seed=0)

@@ -51,17 +51,19 @@ def train_gym(
     """Train ``MLPActorCritic`` with PPO on a gymnasium Box env, serially in this process.
 
     ``config.total_batch`` is the rollout size (T = total_batch / num_envs steps per env); the run does
-    ``total_timesteps // total_batch`` updates. Rewards are multiplied by ``reward_scale`` for learning
-    only (recorded episode returns are unscaled). Episodes are auto-reset in the same step
-    (``AutoresetMode.SAME_STEP``) so truncated episodes bootstrap from their true final observation.
+    ``ceil(total_timesteps / total_batch)`` updates: like stable-baselines3, it collects until it has at
+    least ``total_timesteps`` steps (a floor did one update fewer than SB3 at 100k steps of 1,024).
+    Rewards are multiplied by ``reward_scale`` for learning only (recorded episode returns are unscaled).
+    Episodes are auto-reset in the same step (``AutoresetMode.SAME_STEP``) so truncated episodes bootstrap
+    from their true final observation.
     """
     config.validate()
     if config.total_batch % num_envs:
         raise ConfigError(f"config key 'total_batch': {config.total_batch} must be divisible by num_envs {num_envs}")
     num_steps = config.total_batch // num_envs
-    num_updates = total_timesteps // config.total_batch
-    if num_updates < 1:
-        raise ValueError(f"total_timesteps {total_timesteps} is less than one total_batch ({config.total_batch})")
+    if total_timesteps < 1:
+        raise ValueError(f"total_timesteps must be at least 1, got {total_timesteps}")
+    num_updates = -(-total_timesteps // config.total_batch)
 
     torch.manual_seed(seed)
     envs = gym.vector.SyncVectorEnv(
