@@ -260,3 +260,18 @@ def test_reproduce_report_writes_the_verdicts_to_out_dir_and_the_parent_folder(t
     # The held-out log's lines since the run started are the ones it drove; the count before is the looks.
     assert record["heldout_log"]["drives_before"] == 1 and record["heldout_log"]["lines"] == [2, 3]
     assert "heldout_log_lines_before" not in record
+
+
+def test_every_run_carries_its_source_commit_and_command(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    from clear.runs.provenance import source_tags
+    from clear.runs.tracking import Tracker, TrackingConfig
+
+    tracker = Tracker(TrackingConfig(f"sqlite:///{tmp_path / 'mlflow.db'}", artifact_root=str(tmp_path / "art")))
+    run_id = tracker.start("a run", {"x": 1}, {"stage": "prep"})
+    tags = MlflowClient(tracker.uri).get_run(run_id).data.tags
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    assert tags["mlflow.source.git.commit"] == head and tags["clear.source.dirty"] in ("true", "false")
+    assert tags["clear.source.commit"].startswith(head) and tags["mlflow.source.type"] == "LOCAL"
+    assert tags["mlflow.source.name"] == source_tags()["mlflow.source.name"] and tags["stage"] == "prep"

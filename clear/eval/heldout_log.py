@@ -23,7 +23,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-DEFAULT_PATH = "results/heldout_log.jsonl"  # relative to the directory the stage runs in (the checkout)
+from clear.runs.provenance import HELDOUT_LOG
+
+DEFAULT_PATH = HELDOUT_LOG  # relative to the directory the stage runs in (the checkout)
 RESULT_KEYS = ("driving_score", "driving_score_lb20", "success_rate", "route_completion")
 
 

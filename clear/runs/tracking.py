@@ -27,6 +27,7 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from clear.config import ConfigError
+from clear.runs.provenance import source_tags
 
 PARAM_VALUE_LIMIT = 6000  # MLflow's limit on one param value
 PARENT_TAG = "mlflow.parentRunId"  # MLflow's own tag for nested runs (the UI folds children under it)
@@ -118,7 +119,7 @@ class Tracker:
             experiment_id = client.create_experiment(self.experiment, artifact_location=location)
         else:
             experiment_id = experiment.experiment_id
-        run = client.create_run(experiment_id, run_name=run_name, tags=dict(tags))
+        run = client.create_run(experiment_id, run_name=run_name, tags={**source_tags(), **tags})
         self.run_id = run.info.run_id
         client.log_batch(self.run_id, params=[Param(k, v) for k, v in flatten(params).items()])
         return self.run_id
