@@ -40,6 +40,7 @@ from clear.config import (
     validate_section,
 )
 from clear.envs.drive_env import DriveEnvConfig
+from clear.eval.main_job import headline_metrics, verdict_lines
 from clear.runs.identity import stage_identity
 from clear.runs.job_paths import check_stage_paths, resolve_runs_root
 from clear.runs.recipe import Recipe, run_stage
@@ -281,6 +282,9 @@ def main(argv: list[str] | None = None) -> dict:
         owns_ray = connect(config.cluster)
         summary = run_stages(config, forced, tracker.active_run_id, tracker)
         tracker.set_tags({f"{name}.mlflow_run_id": s["mlflow_run_id"] for name, s in summary["stages"].items()})
+        if "evaluate" in summary["stages"]:  # the parent carries the verdict: compare pipelines without children
+            table = json.loads(Path(summary["stages"]["evaluate"]["outputs"]["summary"]).read_text())
+            tracker.log_metrics(headline_metrics(table), step=0)
         pipeline.complete({"summary": write_json_atomic(pipeline.folder / SUMMARY_FILE, summary)})
         status = "FINISHED"
     except KeyboardInterrupt:
@@ -290,17 +294,24 @@ def main(argv: list[str] | None = None) -> dict:
         pipeline.close(status)
         if owns_ray:
             shutdown()
-    print(json.dumps(summary, indent=2))
+    # Every stage's numbers are in the summary file, not on the console (issue #26: no JSON dump).
+    print(f"pipeline summary (every stage's outputs and metrics): {pipeline.folder / SUMMARY_FILE}")
     print_verdict(summary, config.tracking.experiment)
     return summary
 
 
 def print_verdict(summary: dict[str, Any], experiment: str) -> None:
-    """The evaluation table (IL vs CLEAR vs expert on both suites) and where to see it in the MLflow UI."""
+    """The evaluation table (IL vs CLEAR vs expert on both suites), whether CLEAR beat IL at this budget with
+    its interval, and where to see it all in the MLflow UI."""
     evaluate = summary["stages"].get("evaluate")
     if evaluate is None:
         return
     print("\n" + Path(evaluate["outputs"]["closed_loop_md"]).read_text())
+    finetune = summary["stages"].get("finetune")
+    table = json.loads(Path(evaluate["outputs"]["summary"]).read_text())
+    samples = finetune["metrics"].get("samples") if finetune else None
+    for line in verdict_lines(table["differences"], samples):  # whether CLEAR beat IL at this budget
+        print(line)
     uri = summary["mlflow_uri"]
     ui = f"mlflow ui --backend-store-uri {uri}" if not uri.startswith("http") else uri
     print(

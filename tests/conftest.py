@@ -211,5 +211,7 @@ def tiny_pipeline(tmp_path_factory) -> TinyPipeline:
         return proc.stdout
 
     root, stdout = shared_once(tmp_path_factory, "tiny_pipeline", make)
-    summary, _ = json.JSONDecoder().raw_decode(stdout[stdout.index("{") :])
+    marker = "pipeline summary (every stage's outputs and metrics): "
+    summary_file = next(line.removeprefix(marker) for line in stdout.splitlines() if line.startswith(marker))
+    summary = json.loads(Path(summary_file).read_text())
     return TinyPipeline(root, TINY_PIPELINE, summary, stdout)

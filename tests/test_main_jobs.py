@@ -79,6 +79,17 @@ def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tiny_pipeline):
     assert {d["identity"] for d in drives} == {stages["evaluate"]["identity"]}
     stdout = tiny_pipeline.stdout
     assert "| IL" in stdout and "| CLEAR" in stdout and "mlflow ui --backend-store-uri" in stdout
+    # Under the table: whether CLEAR beat IL at this budget, with its interval, and where the findings are.
+    assert "bench2drive: CLEAR - IL DS " in stdout and "one training seed at 128 samples" in stdout
+    assert "results/reproduction.md" in stdout
+    # The parent run carries the headline numbers, so two pipelines compare without opening children.
+    from mlflow.tracking import MlflowClient
+
+    parent = MlflowClient(f"sqlite:///{root / 'mlflow.db'}").get_run(summary["parent_run_id"]).data.metrics
+    assert parent["bench2drive/CLEAR/driving_score"] == pytest.approx(
+        evaluate["closed_loop"]["CLEAR"]["bench2drive"]["driving_score"]
+    )
+    assert {"bench2drive/CLEAR_minus_IL/driving_score_ci_low", "bench2drive/expert/success_rate"} <= set(parent)
 
 
 def test_full_pipeline_validates_every_stage_before_work(tmp_path):

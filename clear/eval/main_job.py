@@ -24,6 +24,13 @@ REPRODUCTION_RECORD = "results/reproduction.md"
 TABLE_KEYS = ("driving_score", "driving_score_ci", "success_rate", "route_completion", "routes", "episodes")
 
 
+def _count(samples: Any) -> str:
+    """A sample count as a reader writes it (MLflow hands metrics back as floats: 8192.0 is 8,192)."""
+    if isinstance(samples, (int, float)) and float(samples).is_integer():
+        return f"{int(samples):,}"
+    return fmt(samples)
+
+
 def _state(low: float, high: float) -> str:
     return HOLDS if low > 0 else FAILS if high < 0 else INCONCLUSIVE
 
@@ -45,7 +52,7 @@ def verdict_lines(
         lines.append(
             f"{d['suite']}: {arm} - {baseline} DS {d['difference']:+.2f}, {d['confidence']:.0%} CI "
             f"[{d['ci_low']:.2f}, {d['ci_high']:.2f}] over {d['routes']} routes, one training seed at "
-            f"{fmt(samples)} samples: {reading} ({state})."
+            f"{_count(samples)} samples: {reading} ({state})."
         )
     if lines:
         lines.append(
@@ -54,6 +61,23 @@ def verdict_lines(
             "(python pipelines/ablate.py reproduce)."
         )
     return lines
+
+
+def headline_metrics(evaluate: Mapping[str, Any]) -> dict[str, float]:
+    """What a user compares across pipelines, under stable names for the parent run: per suite and policy
+    DS / SR / RC, and each policy minus the baseline in DS with its interval (issue #26: the parent run
+    carries the verdict)."""
+    metrics: dict[str, float] = {}
+    for label, per_suite in evaluate["closed_loop"].items():
+        for suite, table in per_suite.items():
+            for key in ("driving_score", "success_rate", "route_completion"):
+                if table.get(key) is not None:
+                    metrics[f"{suite}/{label}/{key}"] = float(table[key])
+    for d in evaluate["differences"]:
+        if d["metric"] == "driving_score":
+            name = f"{d['suite']}/{d['policy']}_minus_{d['baseline']}/driving_score"
+            metrics |= {name: d["difference"], f"{name}_ci_low": d["ci_low"], f"{name}_ci_high": d["ci_high"]}
+    return {k: v for k, v in metrics.items() if v == v}  # NaN (an undefined number) left out
 
 
 def main_job_record(
