@@ -134,6 +134,7 @@ class FinetuneConfig:
             self.cluster.learner_resource,
             self.max_failures,
             self.keep_checkpoints,
+            self.cluster.train_log_level,
         )
 
     def validate(self) -> None:

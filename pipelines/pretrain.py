@@ -87,6 +87,7 @@ class PretrainConfig:
             self.cluster.learner_resource,
             self.max_failures,
             self.keep_checkpoints,
+            self.cluster.train_log_level,
         )
 
     def validate(self) -> None:

@@ -208,6 +208,7 @@ def tiny_pipeline(tmp_path_factory) -> TinyPipeline:
             env={**os.environ, "RAY_AUTH_MODE": "disabled", "SDL_VIDEODRIVER": "dummy"},
         )
         assert proc.returncode == 0, proc.stderr[-3000:]
+        (root / "stderr.txt").write_text(proc.stderr)  # what the user's terminal showed besides stdout
         return proc.stdout
 
     root, stdout = shared_once(tmp_path_factory, "tiny_pipeline", make)

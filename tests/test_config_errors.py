@@ -419,3 +419,10 @@ def test_a_mapping_where_a_path_belongs_is_one_line_naming_the_entry():
         load_config(EvaluateConfig, evaluate.DEFAULT_CONFIG, ["policies.0.b=1"])
     with pytest.raises(ConfigError, match=r"^config key 'finetune\.env\.carla\.route_files\.x': must be a route file"):
         load_config(FullConfig, full.DEFAULT_CONFIG, ["finetune.env.carla.route_files.x.b=1"])
+
+
+def test_ray_trains_console_log_level_is_checked():
+    with pytest.raises(
+        ConfigError, match=r"config key 'cluster.train_log_level': must be one of DEBUG, INFO, WARNING, ERROR"
+    ):
+        validate_section("cluster", ClusterConfig(train_log_level="LOUD"))

@@ -82,6 +82,9 @@ def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tiny_pipeline):
     # Under the table: whether CLEAR beat IL at this budget, with its interval, and where the findings are.
     assert "bench2drive: CLEAR - IL DS " in stdout and "one training seed at 128 samples" in stdout
     assert "results/reproduction.md" in stdout
+    # A quiet console: Ray Train's report dicts and checkpoint paths stay out (cluster.train_log_level WARNING).
+    console = (root / "stderr.txt").read_text()
+    assert "Reporting training result" not in console and "Checkpoint successfully created" not in console
     # The parent run carries the headline numbers, so two pipelines compare without opening children.
     from mlflow.tracking import MlflowClient
 

@@ -22,6 +22,9 @@ def _default_local_resources() -> dict[str, float]:
     return {"sim": 2.0, "learner": 1.0}
 
 
+TRAIN_LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+
 @dataclass
 class ClusterConfig:
     """Where the Ray cluster is and which resource tags route actors to simulator / learner nodes."""
@@ -43,6 +46,9 @@ class ClusterConfig:
     local_resources: dict[str, float] = field(default_factory=_default_local_resources)
     # Ray namespace for named actors and jobs of this project.
     namespace: str = "clear"
+    # Ray Train's own console logs in the learner stages. WARNING keeps the console to the stages' own lines:
+    # INFO adds every report's metric dict, checkpoint path and worker-group start (dozens of lines a stage).
+    train_log_level: str = "WARNING"
 
     def validate(self) -> None:
         """Raise ``ConfigError`` naming the first bad key (relative to this config; see ``validate_section``)."""
@@ -51,6 +57,11 @@ class ClusterConfig:
                 f"config key 'address': must be None (embedded local Ray) or a non-empty address, got {self.address!r}"
             )
         check(self, "num_cpus", ge=1)
+        if self.train_log_level not in TRAIN_LOG_LEVELS:
+            raise ConfigError(
+                f"config key 'train_log_level': must be one of {', '.join(TRAIN_LOG_LEVELS)}, "
+                f"got {self.train_log_level!r}"
+            )
         for name in ("simulator_resource", "learner_resource", "namespace", "dashboard_host"):
             if not str(getattr(self, name)).strip():
                 raise ConfigError(f"config key '{name}': must be a non-empty string, got {getattr(self, name)!r}")

@@ -44,6 +44,7 @@ class LearnerGroup:
     # How many of the latest checkpoints stay on storage (None: all). A resumed or restarted run needs only
     # the latest; at paper scale every checkpoint embeds the 1B VLA.
     keep_checkpoints: int | None = None
+    train_log_level: str = "WARNING"  # Ray Train's console logs (clear.cluster.ClusterConfig.train_log_level)
 
 
 class TrainStorage(Protocol):
@@ -59,12 +60,12 @@ def fit_learner_group(
 ) -> Any:
     """Run ``train_loop`` on ``group.num_workers`` workers, each needing {CPU, learner tag: 1}; the Ray Train
     result. Checkpoints go to the stage's storage (its folder's ``ray_train/``, or the object store's)."""
-    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+    from ray.train import CheckpointConfig, FailureConfig, LoggingConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
     storage_path, storage_filesystem = stage.train_storage()
     trainer = TorchTrainer(
-        train_loop,
+        _at_log_level(train_loop, group.train_log_level),
         train_loop_config=loop_config,
         scaling_config=ScalingConfig(
             num_workers=group.num_workers,
@@ -77,9 +78,30 @@ def fit_learner_group(
             storage_filesystem=storage_filesystem,
             failure_config=FailureConfig(max_failures=group.max_failures),
             checkpoint_config=CheckpointConfig(num_to_keep=group.keep_checkpoints),
+            # Ray Train v2's RunConfig (the one ray.train hands out at run time) takes it; the stubs are v1's.
+            logging_config=LoggingConfig(log_level=group.train_log_level),  # type: ignore[call-arg]
         ),
     )
     return trainer.fit()
+
+
+def _at_log_level(train_loop: Callable[[dict], None], level: str) -> Callable[[dict], None]:
+    """``train_loop`` with Ray Train's per-report log line at ``level`` on its worker. RunConfig's
+    LoggingConfig filters the ``ray.train`` loggers, but Ray 2.60 logs "Reporting training result N:
+    TrainingReport(...)" through a logger named after its source file, which that filter does not match."""
+
+    def loop(config: dict) -> None:
+        import logging
+
+        try:
+            from ray.train.v2._internal.execution import context
+        except ImportError:  # another Ray layout: its report lines stay (ray is pinned to 2.60)
+            pass
+        else:
+            logging.getLogger(context.__file__).setLevel(getattr(logging, level))
+        train_loop(config)
+
+    return loop
 
 
 def resume_state(filename: str, identity: str, stage: str) -> dict | None:
