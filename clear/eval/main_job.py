@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from clear.eval.closed_loop import HELD_OUT_SUITES
 from clear.eval.tables import fmt, markdown_table
 from clear.eval.verdict import FAILS, HOLDS, INCONCLUSIVE
 
@@ -86,6 +87,8 @@ def main_job_record(
     """The numbers a README quotes from one main-job run: per label and suite the table numbers, the
     differences, the verdict lines, and the command and commit that made them."""
     samples = pipeline["stages"]["finetune"]["metrics"].get("samples")
+    if isinstance(samples, float) and samples.is_integer():
+        samples = int(samples)  # MLflow hands metrics back as floats
     return {
         "command": command,
         "commit": commit,
@@ -99,13 +102,20 @@ def main_job_record(
     }
 
 
+def _label_order(label: str) -> tuple[int, str]:
+    return ({"IL": 0, "expert": 2}.get(label, 1), label)  # the baseline first, the ceiling last
+
+
 def readme_tables(record: Mapping[str, Any]) -> str:
-    """The README's quote of ``record``: a table per suite, then the verdict lines."""
-    suites = list(dict.fromkeys(s for per_suite in record["closed_loop"].values() for s in per_suite))
+    """The README's quote of ``record``: a table per suite (longest6 first; IL, the RL rows, the expert),
+    then the verdict lines."""
+    found = {s for per_suite in record["closed_loop"].values() for s in per_suite}
+    suites = [s for s in HELD_OUT_SUITES if s in found] + sorted(found - set(HELD_OUT_SUITES))
     parts = []
     for suite in suites:
         body = []
-        for label, per_suite in record["closed_loop"].items():
+        for label in sorted(record["closed_loop"], key=_label_order):
+            per_suite = record["closed_loop"][label]
             if suite not in per_suite:
                 continue
             row = per_suite[suite]
