@@ -169,8 +169,9 @@ def run_ablation(
     # Validated: from here on the stages log their progress (episodes done / total, ETA) at INFO.
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     tracker = Tracker(config.tracking)
+    identity = stage_identity(f"ablate-{ablation}", config, {})
     parent = StageRun(
-        config.runs_root, f"ablate-{ablation}", stage_identity(f"ablate-{ablation}", config, {}), tracker, reuse=False
+        config.runs_root, f"ablate-{ablation}", identity, tracker, reuse=False, label=f"ablation {ablation}"
     )
     owns_ray, status = False, "FAILED"
     try:

@@ -276,6 +276,10 @@ class EvaluateRecipe:
             inputs["open_loop_dataset"] = split_content_hash(self.manifest, self.config.open_loop.split)
         return inputs
 
+    def label(self) -> str:
+        """The MLflow run's name: its rows ("evaluate IL/CLEAR/expert")."""
+        return "evaluate " + "/".join(self.config.policies)
+
     def tags(self) -> dict[str, str]:
         cfg = self.config
         return {

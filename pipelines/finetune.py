@@ -259,6 +259,13 @@ class FinetuneRecipe:
         probe_tracking(self.config.tracking)
         return self.identify()
 
+    def label(self) -> str:
+        """The MLflow run's name: what the run is ("finetune waypoint 8k seed 0")."""
+        cfg = self.config
+        n = cfg.total_samples
+        samples = f"{n // 1024}k" if n >= 1024 and n % 1024 == 0 else str(n)
+        return f"finetune {cfg.policy.action_space} {samples} seed {cfg.seed}"
+
     def tags(self) -> dict[str, str]:
         cfg = self.config
         return {

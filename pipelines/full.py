@@ -274,7 +274,8 @@ def main(argv: list[str] | None = None) -> dict:
     tracker = Tracker(config.tracking)
     # The pipeline's own folder holds its lock and parent run: a killed pipeline rerun with the same
     # config reopens its parent; after a finished one, a rerun is a new parent run (reuse=False).
-    pipeline = StageRun(config.runs_root, "full", stage_identity("full", config, {}), tracker, reuse=False)
+    identity = stage_identity("full", config, {})
+    pipeline = StageRun(config.runs_root, "full", identity, tracker, reuse=False, label="pipeline")
     owns_ray = False
     status = "FAILED"
     try:

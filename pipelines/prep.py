@@ -191,6 +191,10 @@ class PrepRecipe:
         probe_tracking(self.config.tracking)
         return self.identity
 
+    def label(self) -> str:
+        """The MLflow run's name: what the run is."""
+        return f"prep {self.config.num_routes} routes"
+
     def tags(self) -> dict[str, str]:
         return {"config_hash": self.hash}
 

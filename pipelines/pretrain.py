@@ -160,6 +160,10 @@ class PretrainRecipe:
         probe_tracking(self.config.tracking)
         return self.identify()
 
+    def label(self) -> str:
+        """The MLflow run's name: what the run is."""
+        return f"pretrain {self.config.model.preset} {self.config.epochs} ep"
+
     def tags(self) -> dict[str, str]:
         return {
             "dataset_manifest_hash": self.manifest["config_hash"],

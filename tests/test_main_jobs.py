@@ -88,6 +88,21 @@ def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tiny_pipeline):
     # The parent run carries the headline numbers, so two pipelines compare without opening children.
     from mlflow.tracking import MlflowClient
 
+    # Run names say what each run is; the identity is a tag (and names the Ray Train run, which resumes by it).
+    client = MlflowClient(f"sqlite:///{root / 'mlflow.db'}")
+    runs = client.search_runs([client.get_experiment_by_name("clear").experiment_id])
+    names = {run.data.tags.get("stage", ""): run.info.run_name for run in runs}
+    assert names == {
+        "full": "pipeline",
+        "prep": "prep 2 routes",
+        "pretrain": "pretrain tiny 1 ep",
+        "finetune": "finetune waypoint 128 seed 0",
+        "evaluate": "evaluate IL/CLEAR/expert",
+    }, names
+    assert {run.data.tags["stage_identity"] for run in runs if run.data.tags["stage"] == "evaluate"} == {
+        stages["evaluate"]["identity"]
+    }
+
     parent = MlflowClient(f"sqlite:///{root / 'mlflow.db'}").get_run(summary["parent_run_id"]).data.metrics
     assert parent["bench2drive/CLEAR/driving_score"] == pytest.approx(
         evaluate["closed_loop"]["CLEAR"]["bench2drive"]["driving_score"]

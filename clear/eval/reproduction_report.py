@@ -18,7 +18,8 @@ from clear.eval.two_level import CONFIDENCE, REPLICATES
 METHOD = (
     "The unit is the route. A row's DS / SR / RC: the mean over training seeds and routes of each route's "
     "mean over its evaluation seeds (± the sample std of the per-seed means; the per-seed DS beside). "
-    "Every interval is a 95 % percentile bootstrap with two levels, crossed ({replicates} replicates, seed 0; "
+    "Every interval is a 95 % percentile bootstrap with two levels, crossed ({replicates} replicates, 2,000 for "
+    "the IQM and the probability of improvement, seed 0; "
     "`clear.eval.two_level.crossed_interval`): each replicate draws the routes once, shared by the arms "
     "compared (a difference is paired by route), and each arm's training seeds once for all of its routes "
     "(a seed's effect is shared by its routes). IL and the expert are one model each: only their routes vary. "

@@ -32,7 +32,7 @@ from clear.runs.tracking import Tracker
 class Recipe(Protocol):
     """One stage, as ``run_stage`` runs it (the steps in the order it calls them)."""
 
-    name: str  # the stage's name: its folder <runs_root>/<name>/ and its MLflow run <name>-<identity>
+    name: str  # the stage's name: its folder <runs_root>/<name>/ and its Ray Train run <name>-<identity>
     config: Any  # the stage's config dataclass (``runs_root``); its fields are the MLflow run's params
     options: StageOptions  # force a rebuild, the parent MLflow run
     tracker: Tracker  # the stage's MLflow run (started, reopened or pointed at a reused one by open())
@@ -45,6 +45,8 @@ class Recipe(Protocol):
     def tags(self) -> Mapping[str, str]:
         """The MLflow run's tags beside its params (the inputs' hashes and paths)."""
         ...
+
+    # Optional: ``label() -> str``, the MLflow run's name ("pretrain tiny 8 ep"); without it, <name>-<identity>.
 
     def setup(self) -> None:
         """Take what the work needs (Ray, shared-storage checks, actors); skipped when a result is reused."""
@@ -84,7 +86,10 @@ def run_stage(recipe: Recipe) -> StageResult:
     status = "FAILED"
     try:
         identity = recipe.validate()  # fails before anything starts
-        recipe.stage = StageRun(recipe.config.runs_root, recipe.name, identity, recipe.tracker, recipe.options)
+        label = recipe.label() if hasattr(recipe, "label") else None  # the MLflow run's readable name
+        recipe.stage = StageRun(
+            recipe.config.runs_root, recipe.name, identity, recipe.tracker, recipe.options, label=label
+        )
         result = recipe.stage.open(to_dict(recipe.config), recipe.tags())
         if result is None:
             recipe.setup()

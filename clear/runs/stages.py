@@ -120,6 +120,7 @@ class StageRun:
         options: StageOptions | None = None,
         *,
         reuse: bool = True,
+        label: str | None = None,
     ):
         self.stage, self.identity, self.tracker = stage, identity, tracker
         self.options = options or StageOptions()
@@ -128,7 +129,9 @@ class StageRun:
         self.store = open_store(runs_root)
         self.stage_dir = (self.store.cache if self.store is not None else Path(runs_root).resolve()) / stage
         self.folder = self.stage_dir / identity
-        self.run_name = f"{stage}-{identity}"  # the MLflow run name and the Ray Train run name
+        self.run_name = f"{stage}-{identity}"  # the Ray Train run name (its storage folder: what resumes it)
+        # What the MLflow UI shows: what the run is ("finetune waypoint 8k seed 0"); the identity is a tag.
+        self.label = label or self.run_name
         self.resumed = False  # an earlier attempt's MLflow run was reopened
         self.result: StageResult | None = None
         self._folder_lock = FolderLock(self.folder, f"{stage} {identity}")
@@ -203,7 +206,7 @@ class StageRun:
                 tags.update(previous_mlflow_run_id=previous_id, previous_tracking_uri=str(previous.get("tracking_uri")))
             if parent is not None:
                 tags[PARENT_TAG] = parent
-            self.tracker.start(self.run_name, params, {**tags, "attempts": "1"})
+            self.tracker.start(self.label, params, {**tags, "attempts": "1"})
         self._started = True
         record = {
             "mlflow_run_id": self.tracker.active_run_id,
@@ -259,7 +262,7 @@ class StageRun:
             self.tracker.run_id = run_id
         elif parent is not None:
             run_id = self.tracker.start(
-                self.run_name,
+                f"{self.label} (reused)",
                 params,
                 {
                     **tags,
