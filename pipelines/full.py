@@ -283,8 +283,8 @@ def main(argv: list[str] | None = None) -> dict:
         owns_ray = connect(config.cluster)
         summary = run_stages(config, forced, tracker.active_run_id, tracker)
         tracker.set_tags({f"{name}.mlflow_run_id": s["mlflow_run_id"] for name, s in summary["stages"].items()})
-        if "evaluate" in summary["stages"]:  # the parent carries the verdict: compare pipelines without children
-            table = json.loads(Path(summary["stages"]["evaluate"]["outputs"]["summary"]).read_text())
+        table = evaluate_table(summary)
+        if table is not None:  # the parent carries the verdict: compare pipelines without children
             tracker.log_metrics(headline_metrics(table), step=0)
         pipeline.complete({"summary": write_json_atomic(pipeline.folder / SUMMARY_FILE, summary)})
         status = "FINISHED"
@@ -297,19 +297,24 @@ def main(argv: list[str] | None = None) -> dict:
             shutdown()
     # Every stage's numbers are in the summary file, not on the console (issue #26: no JSON dump).
     print(f"pipeline summary (every stage's outputs and metrics): {pipeline.folder / SUMMARY_FILE}")
-    print_verdict(summary, config.tracking.experiment)
+    print_verdict(summary, table, config.tracking.experiment)
     return summary
 
 
-def print_verdict(summary: dict[str, Any], experiment: str) -> None:
-    """The evaluation table (IL vs CLEAR vs expert on both suites), whether CLEAR beat IL at this budget with
-    its interval, and where to see it all in the MLflow UI."""
+def evaluate_table(summary: dict[str, Any]) -> dict[str, Any] | None:
+    """The evaluate stage's summary.json (its tables' numbers), or None when the pipeline ran no evaluate."""
     evaluate = summary["stages"].get("evaluate")
-    if evaluate is None:
+    return None if evaluate is None else json.loads(Path(evaluate["outputs"]["summary"]).read_text())
+
+
+def print_verdict(summary: dict[str, Any], table: dict[str, Any] | None, experiment: str) -> None:
+    """The evaluation table (IL vs CLEAR vs expert on both suites), whether CLEAR beat IL at this budget with
+    its interval, and where to see it all in the MLflow UI. ``table``: ``evaluate_table(summary)``."""
+    evaluate = summary["stages"].get("evaluate")
+    if evaluate is None or table is None:
         return
     print("\n" + Path(evaluate["outputs"]["closed_loop_md"]).read_text())
     finetune = summary["stages"].get("finetune")
-    table = json.loads(Path(evaluate["outputs"]["summary"]).read_text())
     samples = finetune["metrics"].get("samples") if finetune else None
     for line in verdict_lines(table["differences"], samples):  # whether CLEAR beat IL at this budget
         print(line)

@@ -19,7 +19,7 @@ from typing import Any
 
 from clear.eval.closed_loop import HELD_OUT_SUITES
 from clear.eval.tables import fmt, markdown_table
-from clear.eval.verdict import FAILS, HOLDS, INCONCLUSIVE
+from clear.eval.verdict import FAILS, HOLDS, INCONCLUSIVE, interval_state
 
 REPRODUCTION_RECORD = "results/reproduction.md"
 TABLE_KEYS = ("driving_score", "driving_score_ci", "success_rate", "route_completion", "routes", "episodes")
@@ -32,10 +32,6 @@ def _count(samples: Any) -> str:
     return fmt(samples)
 
 
-def _state(low: float, high: float) -> str:
-    return HOLDS if low > 0 else FAILS if high < 0 else INCONCLUSIVE
-
-
 def verdict_lines(
     differences: Sequence[Mapping[str, Any]], samples: Any, arm: str = "CLEAR", baseline: str = "IL"
 ) -> list[str]:
@@ -44,7 +40,7 @@ def verdict_lines(
     for d in differences:
         if d["policy"] != arm or d["baseline"] != baseline or d["metric"] != "driving_score":
             continue
-        state = _state(d["ci_low"], d["ci_high"])
+        state = interval_state(d["ci_low"], d["ci_high"])
         reading = {
             HOLDS: f"{arm} beat {baseline}",
             FAILS: f"{arm} fell below {baseline}",

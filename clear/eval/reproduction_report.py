@@ -11,7 +11,8 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from clear.eval import verdict
-from clear.eval.reproduction import MIN_EVALUATION_SEEDS, MIN_TRAINING_SEEDS, PRIMARY, SECONDARY, SHORT, Finding
+from clear.eval.ablation import SHORT
+from clear.eval.reproduction import MIN_EVALUATION_SEEDS, MIN_TRAINING_SEEDS, PRIMARY, SECONDARY, Finding
 from clear.eval.tables import fmt, markdown_table
 from clear.eval.two_level import CONFIDENCE, REPLICATES
 

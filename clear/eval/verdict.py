@@ -32,18 +32,21 @@ class Criterion:
     reason: str = ""
 
 
+def interval_state(low: float, high: float) -> str:
+    """An interval's reading of its difference: above 0 holds, below 0 fails, covering 0 is inconclusive."""
+    return HOLDS if low > 0 else FAILS if high < 0 else INCONCLUSIVE
+
+
 def judge(name: str, rule: str, interval: Interval, *arrays: np.ndarray) -> Criterion:
     """The criterion's state from its interval; ``arrays``: the data it was computed from (a criterion whose
     arrays hold one value in every cell, the same in all, is not informative)."""
     if arrays and len({float(v) for a in arrays for v in np.ravel(a)}) == 1:
         value = float(np.ravel(arrays[0])[0])
         return Criterion(name, rule, interval, NOT_INFORMATIVE, f"every run scored {value:g} on every route")
-    if interval.low > 0:
-        return Criterion(name, rule, interval, HOLDS)
-    if interval.high < 0:
-        return Criterion(name, rule, interval, FAILS, f"interval [{interval.low:.2f}, {interval.high:.2f}] below 0")
-    why = f"interval [{interval.low:.2f}, {interval.high:.2f}] covers 0"
-    return Criterion(name, rule, interval, INCONCLUSIVE, why)
+    state = interval_state(interval.low, interval.high)
+    shown = f"interval [{interval.low:.2f}, {interval.high:.2f}]"
+    why = {HOLDS: "", FAILS: f"{shown} below 0", INCONCLUSIVE: f"{shown} covers 0"}[state]
+    return Criterion(name, rule, interval, state, why)
 
 
 def missing(name: str, rule: str, reason: str) -> Criterion:
