@@ -34,7 +34,9 @@ class SlowTraceEnv(gym.Env):
     ``marker`` file it creates keeps its restarted process from hanging again.
     """
 
-    FAST_S, SLOW_S, HANG_S = 0.005, 0.03, 60.0
+    # The slow actor's step is 30x the fast one's so that the gap dwarfs a loaded machine's per-call
+    # overhead: at 30 ms against 5 ms, CI on two busy cores once gave the groups [9, 8, 8, 7].
+    FAST_S, SLOW_S, HANG_S = 0.005, 0.15, 60.0
 
     def __init__(self, index: int, hang_at: int = 0, marker: str = ""):
         self.index, self.hang_at, self.marker, self.calls = index, hang_at, marker, 0
