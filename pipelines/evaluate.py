@@ -378,6 +378,7 @@ class EvaluateRecipe:
             baseline=cfg.baseline,
             routes=cfg.route_ids(suite),
             seeds=cfg.seeds,
+            route_limits=cfg.env.route_limits,
             summary=summarize(results),
         )
         heldout_log.append(cfg.heldout_log, drive)

@@ -180,7 +180,7 @@ def _episodes(policy: str, ds_by_route: dict[int, float], seeds=(7, 8)) -> tuple
                 "driving_score": ds + seed - 7.5,  # the two evaluation seeds average to ds
                 "success": ds > 50,
                 "route_completion": min(100.0, ds + 10),
-                "driving_score_lb20": ds,
+                "driving_score_extended": ds,
                 "efficiency": 50.0,
                 "comfort": 50.0,
                 "distance": 400.0,

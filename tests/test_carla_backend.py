@@ -512,14 +512,14 @@ def test_a_synthetic_carla_episode_scores_the_hand_computed_lb20_value():
     assert summary["route_completion"] == pytest.approx(100.0)
     assert summary["min_speed_segments"] == [100.0, 100.0, 50.0, 100.0]
     assert summary["outside_route_factor"] == pytest.approx(0.9)
-    assert summary["driving_score_lb20"] == pytest.approx(lb20)
-    assert summary["driving_score"] == pytest.approx(lb20 * 0.8)  # plus our speeding penalty
+    assert summary["driving_score"] == pytest.approx(lb20)  # the headline DS is LB2.0's
+    assert summary["driving_score_extended"] == pytest.approx(lb20 * 0.8)  # plus our speeding penalty
     expected_counts = {"collision_vehicle": 1, "collision_pedestrian": 1, "collision_layout": 1, "speeding": 1}
     expected_counts |= {"red_light": 1, "stop_sign": 1, "min_speed": 1, "timeout": 0, "scenario_timeout": 0}
     assert {k: summary["infractions"][k] for k in expected_counts} == expected_counts
     assert summary["success"] is False and summary["termination"] == "route_completed"
     # metrics' own summary knows no pedestrian / red light / stop coefficient: why carla_summary exists.
-    assert metrics.summary("route_completed")["driving_score_lb20"] == pytest.approx(100 * 0.6 * 0.65 * 0.85 * 0.9)
+    assert metrics.summary("route_completed")["driving_score"] == pytest.approx(100 * 0.6 * 0.65 * 0.85 * 0.9)
 
 
 def test_a_clean_carla_route_succeeds_with_full_score():
@@ -528,7 +528,8 @@ def test_a_clean_carla_route_succeeds_with_full_score():
         metrics.progress = 2.0 * (step + 1)
         metrics.record_step(10.0, 0.0, 2.0, True, 30.0, None, None)
     summary = carla_summary(metrics, "route_completed")
-    assert summary["driving_score"] == pytest.approx(100.0) and summary["driving_score_lb20"] == pytest.approx(100.0)
+    assert summary["driving_score"] == pytest.approx(100.0)
+    assert summary["driving_score_extended"] == pytest.approx(100.0)
     assert summary["success"] is True
 
 

@@ -141,7 +141,7 @@ def _episodes(policy: str, scores: list[list[float]]) -> list[EpisodeResult]:
         for seed, score in enumerate(route_scores):
             metrics = {
                 "driving_score": score,
-                "driving_score_lb20": score,
+                "driving_score_extended": score,
                 "success": score > 50,
                 "route_completion": 100.0,
                 "efficiency": 90.0,

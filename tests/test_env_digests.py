@@ -5,6 +5,13 @@ expert and a fixed random policy, reset seed 1000 + route, at most 120 policy st
 that makes the env faster must leave every digest (observations with the camera image, rewards, end
 flags, infos) and every step count as it is; a digest that moves is a behaviour change, to be explained,
 never re-recorded to make the test pass.
+
+Moved once, explained: issue #25 made LB2.0's DS the headline ``driving_score`` and gave the speeding
+score its own name, ``driving_score_extended``. The 9 episodes that end within 120 steps carry the
+summary in their last info: with its keys renamed back (driving_score_extended -> driving_score,
+driving_score -> driving_score_lb20) every one of the 16 gives its digest recorded at 3c9ff98 exactly
+(checked on the plain engine, which the fast one equals). LB2.0's route limits (``route_limits: lb20``)
+end none of these episodes, so they move nothing; tests/test_leaderboard_protocol.py pins them.
 """
 
 import pytest
@@ -18,21 +25,21 @@ MAX_STEPS = 120
 PROTOCOLS = {"train": "train", "validation": "train", "longest6": "leaderboard", "bench2drive": "leaderboard"}
 # "suite/route/policy": (the first 16 hex digits of the episode's sha256, policy steps driven)
 RECORDED = {
-    "train/0/expert": ("081c21a914be9b16", 101),
-    "train/0/random": ("0256832b7980d3c4", 14),
-    "train/7/expert": ("418ba10e7754b995", 118),
-    "train/7/random": ("0b8a72803275a1e6", 3),
+    "train/0/expert": ("40f43bedd8fd5263", 101),
+    "train/0/random": ("9a12138b95c11840", 14),
+    "train/7/expert": ("1f38847f0ab902d7", 118),
+    "train/7/random": ("c35418be8883dd4f", 3),
     "validation/0/expert": ("601129d20e64259f", 120),
-    "validation/0/random": ("2b033cf3177f87b1", 9),
-    "validation/3/expert": ("9c43f4a0eec560fb", 67),
-    "validation/3/random": ("cd25e91b8c2c55a5", 5),
+    "validation/0/random": ("18466704b7db0a16", 9),
+    "validation/3/expert": ("7fe78cd47375fe52", 67),
+    "validation/3/random": ("ea066c2342520fa1", 5),
     "longest6/0/expert": ("326d0a2510f817fa", 120),
     "longest6/0/random": ("5ce309eb5bb48d76", 120),
     "longest6/5/expert": ("03a3d2552e4051a9", 120),
     "longest6/5/random": ("9061a3d2cfe830e2", 120),
-    "bench2drive/0/expert": ("bbd01e2145e7654e", 112),
+    "bench2drive/0/expert": ("a5124ef31942c26f", 112),
     "bench2drive/0/random": ("380d58ad49fa6c98", 120),
-    "bench2drive/23/expert": ("1d63ac32ab38d96e", 57),
+    "bench2drive/23/expert": ("d41d1f4206b9ca46", 57),
     "bench2drive/23/random": ("c644f4be1558d2bc", 120),
 }
 

@@ -30,7 +30,7 @@ def episode(
 ) -> EpisodeResult:
     values = {
         "driving_score": ds,
-        "driving_score_lb20": ds,
+        "driving_score_extended": ds,
         "success": success,
         "route_completion": 100.0,
         "efficiency": 90.0,
@@ -106,7 +106,7 @@ def test_flat_metric_rows_aggregate_into_the_table_keys():
         "routes",
         "driving_score",
         "success_rate",
-        "driving_score_lb20",
+        "driving_score_extended",
         "route_completion",
         "efficiency",
         "comfort",

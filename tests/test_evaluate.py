@@ -171,7 +171,7 @@ def test_loader_refuses_files_it_cannot_drive(inputs, tmp_path):
 def _result(policy, suite, route_id, seed, ds, ability=None, success=False, collisions=0, distance=500.0):
     metrics = {
         "driving_score": ds,
-        "driving_score_lb20": ds,
+        "driving_score_extended": ds,
         "route_completion": min(100.0, ds + 10.0),
         "success": success,
         "efficiency": 80.0 + route_id,
@@ -392,7 +392,7 @@ def test_every_held_out_drive_is_one_line_of_the_held_out_log(evaluated):
         assert line["identity"] == recipe.identity and line["mlflow_run_id"] == summary["run_id"]
         assert line["compared"] == ["IL", "CLEAR", "expert"] and line["baseline"] == "IL"
         assert line["routes"] == recipe.config.route_ids("bench2drive") and line["evaluation_seeds"] == 2
-        assert line["episodes"] == 4 and line["commit"] == recipe.commit
+        assert line["episodes"] == 4 and line["commit"] == recipe.commit and line["route_limits"] == "lb20"
         table = summary["closed_loop"][label]["bench2drive"]
         for key in ("driving_score", "success_rate", "route_completion"):
             assert line["result"][key] == pytest.approx(table[key]), (label, key)

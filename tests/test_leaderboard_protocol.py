@@ -7,7 +7,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from clear.config import ConfigError
 from clear.envs import DriveEnvFactory, make_env, make_env_config
 from clear.envs.metrics import EpisodeMetrics, min_speed_factor
-from clear.envs.protocol import CollisionLog
+from clear.envs.protocol import LB20_BLOCKED_TIME, CollisionLog, RouteClock
 from clear.eval.aggregate import summarize
 from clear.eval.policies import ExpertPolicy
 from clear.rollout.episode_runner import EpisodeJob, run_in_process
@@ -64,11 +64,11 @@ def test_speeding_counts_once_per_zone():
     assert m.infractions["speeding"] == 1
     drive(25.0, 2, "b")
     assert m.infractions["speeding"] == 2
-    assert m.summary("route_completed")["driving_score_lb20"] == pytest.approx(0.0)  # RC 0 here
+    assert m.summary("route_completed")["driving_score_extended"] == pytest.approx(0.0)  # RC 0 here
     m.progress = 1000.0
     summary = m.summary("route_completed")
-    assert summary["driving_score"] == pytest.approx(100.0 * 0.8**2)
-    assert summary["driving_score_lb20"] == pytest.approx(100.0)  # LB2.0 has no speeding infraction
+    assert summary["driving_score_extended"] == pytest.approx(100.0 * 0.8**2)
+    assert summary["driving_score"] == pytest.approx(100.0)  # LB2.0 has no speeding infraction
 
 
 def test_collision_log_follows_lb20_deduplication():
@@ -137,8 +137,8 @@ def test_leaderboard_collision_is_one_event_and_the_route_goes_on():
     # 20 m/s through the route's slower zone is one speeding infraction; no background traffic, so no
     # minimum-speed segment below 100 %.
     assert m["infractions"]["speeding"] == 1 and m["min_speed_factor"] == 1.0
-    assert m["driving_score"] == pytest.approx(100.0 * 0.6 * 0.8)
-    assert m["driving_score_lb20"] == pytest.approx(60.0)
+    assert m["driving_score_extended"] == pytest.approx(100.0 * 0.6 * 0.8)
+    assert m["driving_score"] == pytest.approx(60.0)
 
 
 def test_leaderboard_two_separate_collisions_count_twice():
@@ -150,7 +150,7 @@ def test_leaderboard_two_separate_collisions_count_twice():
     m = info["episode_metrics"]
     assert m["termination"] == "route_completed"
     assert m["infractions"]["collision_vehicle"] == 2
-    assert m["driving_score_lb20"] == pytest.approx(100.0 * 0.6**2)
+    assert m["driving_score"] == pytest.approx(100.0 * 0.6**2)
 
 
 def test_leaderboard_excursion_off_road_counts_once():
@@ -171,7 +171,45 @@ def test_leaderboard_excursion_off_road_counts_once():
     assert m["termination"] == "route_completed"
     assert m["infractions"]["collision_layout"] == 1
     assert m["outside_route_factor"] == 1.0  # the off-road metres are not also outside-route metres
-    assert m["driving_score_lb20"] == pytest.approx(100.0 * 0.65)
+    assert m["driving_score"] == pytest.approx(100.0 * 0.65)
+
+
+def test_lb20_route_clock_buys_time_per_metre_and_blocks_only_a_standing_ego():
+    clock = RouteClock.for_route("leaderboard", "lb20", deviation_m=4.0, blocked_s=25.0, time_limit_s=60.0)
+    assert (clock.deviation_m, clock.blocked_s, clock.time_limit) == (30.0, 180.0, 300.0)
+    clock.tick(10.0, gained_progress_m=100.0, speed=10.0, speed_limit=25.0)
+    assert clock.time_limit == pytest.approx(300.0 + 100.0 / 2.5)  # each metre at 10 % of 25 m/s
+    clock.tick(200.0, gained_progress_m=0.0, speed=0.2, speed_limit=25.0)  # creeping without progress
+    assert clock.stalled_s(200.0) == 0.0  # LB2.0's ActorBlockedTest looks at speed, not progress
+    clock.tick(300.0, gained_progress_m=0.0, speed=0.05, speed_limit=25.0)
+    assert clock.stalled_s(300.0) == pytest.approx(100.0)
+    short = RouteClock.for_route("leaderboard", "short", deviation_m=4.0, blocked_s=25.0, time_limit_s=60.0)
+    short.tick(10.0, 0.0, speed=5.0, speed_limit=25.0)
+    assert (short.deviation_m, short.blocked_s, short.time_limit, short.stalled_s(10.0)) == (4.0, 25.0, 60.0, 10.0)
+    # Training episodes keep the short limits whatever route_limits says.
+    assert not RouteClock.for_route("train", "lb20", 4.0, 25.0, 60.0).lb20
+
+
+@pytest.mark.parametrize("route_limits, ends_after_s", [("short", 25.0), ("lb20", LB20_BLOCKED_TIME)])
+def test_a_standing_ego_is_blocked_after_the_rule_sets_own_time(route_limits, ends_after_s):
+    env = make_env(
+        suite="bench2drive",
+        route_id=40,
+        protocol="leaderboard",
+        route_limits=route_limits,
+        highway={"traffic_density_scale": 0.0, "camera": False},  # nothing to see: the ego stands
+    )
+    env.reset(seed=0)
+    info, _ = _drive(env, lambda: np.array([0.0, 0.0, 0.0, 0.0, 0.0]), max_steps=2000)  # stop and stay
+    m = info["episode_metrics"]
+    assert m["termination"] == "blocked" and m["infractions"]["blocked"] == 1
+    # It ends at the first step past the limit, counted from the last moving (lb20) or progressing step.
+    assert ends_after_s < m["duration_s"] < ends_after_s + 10.0
+
+
+def test_route_limits_key_is_validated_with_its_name():
+    with pytest.raises(ConfigError, match=r"route_limits'.*'lb10'"):
+        make_env(protocol="leaderboard", route_limits="lb10")
 
 
 def test_protocol_key_is_validated_with_its_name():
@@ -199,7 +237,7 @@ def test_suite_evaluation_uses_the_leaderboard_protocol():
     results = run_in_process(env, ExpertPolicy(), [EpisodeJob("bench2drive", 20, 20)], policy_name="expert")
     summary = summarize(results)
     assert results[0].metrics["protocol"] == "leaderboard"
-    assert "ability_success_rate" in summary and "driving_score_lb20" in summary
+    assert "ability_success_rate" in summary and "driving_score_extended" in summary
 
 
 def test_off_road_metres_are_not_outside_route_metres():

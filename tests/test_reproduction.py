@@ -32,7 +32,7 @@ def _episodes(policy: str, ds_by_suite: dict[str, list[float]], eval_seeds=(0, 1
                     "driving_score": score,
                     "success": ds > 50,
                     "route_completion": min(100.0, ds + 20.0),
-                    "driving_score_lb20": ds,
+                    "driving_score_extended": ds,
                     "efficiency": 50.0,
                     "comfort": 50.0,
                     "distance": 300.0,

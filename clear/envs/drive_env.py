@@ -20,7 +20,7 @@ from omegaconf.errors import OmegaConfBaseException
 from clear.config import ConfigError, check, config_section, describe_config_error, validate_section
 from clear.envs.carla.config import CarlaBackendConfig
 from clear.envs.controller import ControllerConfig
-from clear.envs.protocol import PROTOCOLS
+from clear.envs.protocol import PROTOCOLS, ROUTE_LIMITS
 from clear.envs.reward import RewardConfig
 from clear.envs.routes import SUITES, suite_size
 
@@ -45,7 +45,7 @@ class HighwayBackendConfig:
     traffic_density_scale: float = 1.0  # multiplies each route's traffic density
     max_vehicles: int = 24  # cap on simulated vehicles (cost is O(N^2))
     off_road_margin: float = 0.5  # metres beyond the lane edge (vehicle centre) that count as off-road
-    route_deviation_distance: float = 4.0  # metres away from every route lane that end the route (CARLA: 30)
+    route_deviation_distance: float = 4.0  # metres off every route lane that end the route (lb20 limits: 30)
     # fast: lane projections remembered within a frame and no collision check for pairs too far apart
     # (clear.envs.fast_highway), bit-identical to plain: highway-env as shipped, the reference of
     # tests/test_env_digests.py and of benchmarks/env_speed.py.
@@ -72,6 +72,9 @@ class DriveEnvConfig:
     backend: str = "highway"  # simulator: highway (embedded, highway-env) | carla (CarlaDriveEnv, section carla)
     suite: str = "train"  # route suite: train | validation | longest6 | bench2drive (carla: a carla.route_files key)
     protocol: str = "train"  # episode rules: train (CaRL: collision/off-road end it) | leaderboard (LB2.0)
+    # When an unfinished route ends under leaderboard (clear.envs.protocol): lb20 (LB2.0's own limits) |
+    # short (route_deviation_distance, blocked_timeout_s and the route's time limit, as train always uses)
+    route_limits: str = "lb20"
     route_id: int | None = None  # fixed route; None draws one from the suite at every reset
     action_space: str = "waypoint"  # waypoint (u_wp + controller g) | control (steer, eta)
     image_width: int = 128  # camera image width [px]
@@ -84,7 +87,7 @@ class DriveEnvConfig:
     min_speed_command: float = 0.0  # v_min [m/s]
     max_speed_command: float = 35.0  # v_max [m/s]
     target_point_distances: list[float] = field(default_factory=lambda: [20.0, 50.0])  # [m] ahead
-    blocked_timeout_s: float = 25.0  # terminate when the route progress stalls this long
+    blocked_timeout_s: float = 25.0  # end the route when its progress stalls this long (not under lb20 limits)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     highway: HighwayBackendConfig = field(default_factory=HighwayBackendConfig)  # read only with backend: highway
@@ -108,6 +111,10 @@ class DriveEnvConfig:
             check(self, "route_id", ge=0, lt=size, why=f"suite {self.suite!r} has {size} routes")
         if self.protocol not in PROTOCOLS:
             raise ConfigError(f"config key 'protocol': must be one of {', '.join(PROTOCOLS)}, got {self.protocol!r}")
+        if self.route_limits not in ROUTE_LIMITS:
+            raise ConfigError(
+                f"config key 'route_limits': must be one of {', '.join(ROUTE_LIMITS)}, got {self.route_limits!r}"
+            )
         if self.action_space not in ACTION_SPACES:
             raise ConfigError(
                 f"config key 'action_space': must be one of {', '.join(ACTION_SPACES)}, got {self.action_space!r}"

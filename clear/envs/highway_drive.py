@@ -30,7 +30,7 @@ from clear.envs.fast_highway import engine_types
 from clear.envs.metrics import EpisodeMetrics, comfort_violations
 from clear.envs.navigation import route_command, route_target_points
 from clear.envs.privileged import PrivilegedState
-from clear.envs.protocol import CollisionLog, contact_events, resolve_contacts, route_end
+from clear.envs.protocol import CollisionLog, RouteClock, contact_events, resolve_contacts, route_end
 from clear.envs.reward import progress_term, soft_penalties, step_reward
 from clear.envs.roads import RouteGeometry
 from clear.envs.routes import RouteSpec, make_route, suite_size
@@ -114,7 +114,14 @@ class DriveEnv(gym.Env):
         self.time = 0.0
         self.progress = self._route_progress() or 0.0
         self.metrics.progress = self.progress
-        self._last_progress_gain_time = 0.0
+        cfg = self.config
+        self.route_clock = RouteClock.for_route(
+            cfg.protocol,
+            cfg.route_limits,
+            cfg.highway.route_deviation_distance,
+            cfg.blocked_timeout_s,
+            self._route().time_limit,
+        )
         self.trajectory: list[tuple[float, float, float, float, float]] = []  # (t, x, y, heading, speed)
         self.step_frames: list[int] = []  # trajectory index at each policy step
         self._next_track_id = 0  # other_vehicle_positions' ids, from 0 each episode
@@ -182,7 +189,7 @@ class DriveEnv(gym.Env):
         return self._transition(start_position)
 
     def _transition(self, start_position: np.ndarray):
-        ego, cfg, geometry, spec = self.ego, self.config, self.geometry, self._route()
+        ego, cfg, geometry = self.ego, self.config, self.geometry
         lane_index, lane = ego.lane_index, ego.lane
         s, lateral = lane.local_coordinates(ego.position)
         on_route = geometry.on_route(lane_index)
@@ -190,9 +197,9 @@ class DriveEnv(gym.Env):
         current = self._route_progress()
         if current is not None and current > self.progress + 0.01:
             self.progress = current
-            self._last_progress_gain_time = self.time
         delta_rc = (self.progress - previous) / geometry.length
         speed_limit = geometry.speed_limit_at(self.progress)
+        self.route_clock.tick(self.time, self.progress - previous, float(ego.speed), speed_limit)
         self.metrics.progress = self.progress
         off_road = lane.distance(ego.position) > lane.width_at(s) / 2 + cfg.highway.off_road_margin
         self.metrics.record_step(
@@ -214,10 +221,10 @@ class DriveEnv(gym.Env):
             self.controller.reset()  # the ego was put back on its lane: no stale steering state
         truncated = False
         if termination is None:  # else (train protocol) the collision / excursion ends the episode
-            deviated = not on_route and self._distance_to_route(ego.position) > cfg.highway.route_deviation_distance
-            stalled = self.time - self._last_progress_gain_time
+            clock = self.route_clock
+            deviated = not on_route and self._distance_to_route(ego.position) > clock.deviation_m
             termination, truncated = route_end(
-                self.metrics, deviated, stalled, cfg.blocked_timeout_s, self.time, spec.time_limit
+                self.metrics, deviated, clock.stalled_s(self.time), clock.blocked_s, self.time, clock.time_limit
             )
 
         recent = self.metrics

@@ -18,11 +18,12 @@ Driving score. DS = RC x product of penalties, RC in percent of the route's leng
   0.82774. Background means not scripted: scenario actors (cut-in, hard brake, slow lead, crossing
   stream) are left out, as LB2.0 averages only ``role_name == 'background'`` vehicles.
 - Outside route lanes: DS x (1 - share of the distance driven in lanes that are not route lanes).
-- Speeding (not an LB2.0 infraction, our DS adds it): 0.8 per infraction, LB2.0's stop-sign coefficient.
+- Speeding (not an LB2.0 infraction; only our extended DS, ``driving_score_extended``, applies it): 0.8 per
+  infraction, LB2.0's stop-sign coefficient.
   Why: a posted speed-limit zone is the only traffic-sign rule this simulator has, the one the
   ``traffic_sign`` routes test, and the stop sign is LB2.0's sign infraction. An infraction is > 10 %
   over the limit sustained for 1 s, at most once per violation and once per speed-limit zone (LB2.0
-  counts a stop sign once). ``driving_score_lb20`` is the same DS without it, with LB2.0's penalties only.
+  counts a stop sign once). The headline ``driving_score`` is LB2.0's: without it, LB2.0's penalties only.
 - What this simulator cannot have, so these LB2.0 penalties never occur and our DS never applies them:
   pedestrian collisions (0.5), red lights (0.7), stop signs (0.8), yielding to emergency vehicles
   (0.7), scenario timeouts (0.7). There are no pedestrians, cyclists, traffic lights, stop signs or
@@ -37,8 +38,8 @@ also counts off-road metres as outside-route-lanes and then adds the collision: 
 ``train`` an excursion ends the episode (CaRL), with the same single layout collision.
 
 Episode rules (``protocol``): under ``leaderboard`` only route deviation, blocked and timeout end the
-route, as in LB2.0 (our thresholds: 4 m from every route lane, 25 s without progress, the route's time
-limit; LB2.0's are 30 m, 180 s below 0.1 m/s, and its route timeout). They add no coefficient: RC pays.
+route, as in LB2.0, by LB2.0's own limits unless ``route_limits: short`` (``protocol.RouteClock``). They add
+no coefficient: RC pays.
 
 Success (Bench2Drive): the route completed with no infraction except minimum speed (speeding counts,
 as a stop sign does there), and under 1 m driven outside route lanes (tolerance for lane assignment
@@ -266,8 +267,8 @@ class EpisodeMetrics:
         return {
             "protocol": self.protocol,
             "route_completion": self.route_completion,
-            "driving_score": self.route_completion * self.penalty_product(),
-            "driving_score_lb20": self.route_completion * self.penalty_product(LB20_COEFFICIENTS),
+            "driving_score": self.route_completion * self.penalty_product(LB20_COEFFICIENTS),
+            "driving_score_extended": self.route_completion * self.penalty_product(),
             "success": bool(self.completed and infraction_free),
             "infractions": infractions,
             "min_speed_factor": min_speed_factor(segments),

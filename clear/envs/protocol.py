@@ -16,6 +16,14 @@ blocked and timeout end the route; everything else is a penalty and the ego driv
 - Leaving the drivable area: one layout collision per excursion, then the ego is put back on the
   centre of the lane it left, at rest, as after hitting a barrier (see ``metrics`` for why no metre
   is penalised twice).
+
+When an unfinished route ends (``route_limits``, read under ``leaderboard``; ``train`` always uses
+the short ones): ``lb20`` uses LB2.0's own limits (``route_scenario.py``): ``InRouteTest`` ends the
+route 30 m off it, ``ActorBlockedTest`` after 180 s below 0.1 m/s, ``RouteTimeoutBehavior`` when the
+time exceeds 300 s plus, for each metre of route progress, the time to drive it at 10 % of the local
+speed limit. ``short`` uses the env's own, much tighter ones (``highway.route_deviation_distance``,
+``blocked_timeout_s`` without route progress, the route's fixed time limit): cheaper episodes, kept
+so that a verdict can be read under both rule sets.
 """
 
 from __future__ import annotations
@@ -31,6 +39,12 @@ from highway_env.vehicle.kinematics import Vehicle
 from clear.envs.metrics import EpisodeMetrics
 
 PROTOCOLS = ("train", "leaderboard")
+ROUTE_LIMITS = ("lb20", "short")
+LB20_ROUTE_DEVIATION = 30.0  # m: InRouteTest(offroad_max=30)
+LB20_BLOCKED_SPEED = 0.1  # m/s: ActorBlockedTest(min_speed=0.1) ...
+LB20_BLOCKED_TIME = 180.0  # s: ... (max_time=180)
+LB20_MIN_TIMEOUT = 300.0  # s: RouteTimeoutBehavior.MIN_TIMEOUT
+LB20_TIMEOUT_SPEED_SHARE = 0.1  # RouteTimeoutBehavior.TIMEOUT_ROUTE_PERC / 100
 COLLISION_RADIUS = 5.0  # m: LB2.0 CollisionTest.COLLISION_RADIUS
 COLLISION_MEMORY = 5.0  # s: LB2.0 CollisionTest.MAX_ID_TIME
 STANDING_SPEED = 0.1  # m/s: LB2.0 CollisionTest.EPSILON, below it a contact is not the ego's fault
@@ -133,6 +147,38 @@ def contact_events(
         metrics.add_infraction("collision_layout")
         return "off_road", True
     return None, False
+
+
+class RouteClock:
+    """One route's limits under a rule set: how far off the route ends it, how long it has been blocked,
+    and its time limit so far (LB2.0's grows with progress)."""
+
+    def __init__(self, lb20: bool, deviation_m: float, blocked_s: float, time_limit_s: float):
+        self.lb20 = lb20
+        self.deviation_m = LB20_ROUTE_DEVIATION if lb20 else deviation_m
+        self.blocked_s = LB20_BLOCKED_TIME if lb20 else blocked_s
+        self.time_limit = LB20_MIN_TIMEOUT if lb20 else time_limit_s
+        self._valid_since = 0.0  # when the ego last moved (lb20) or last gained route progress (short)
+
+    @classmethod
+    def for_route(
+        cls, protocol: str, route_limits: str, deviation_m: float, blocked_s: float, time_limit_s: float
+    ) -> RouteClock:
+        return cls(protocol == "leaderboard" and route_limits == "lb20", deviation_m, blocked_s, time_limit_s)
+
+    def tick(self, time: float, gained_progress_m: float, speed: float, speed_limit: float) -> None:
+        """After a step at ``time``: ``gained_progress_m`` the route progress it added (0 when none counted)."""
+        if self.lb20:
+            # RouteTimeoutBehavior: each metre advanced buys the time to drive it at 10 % of the limit.
+            if gained_progress_m > 0:
+                self.time_limit += gained_progress_m / (LB20_TIMEOUT_SPEED_SHARE * max(speed_limit, 1e-6))
+            if speed >= LB20_BLOCKED_SPEED:
+                self._valid_since = time
+        elif gained_progress_m > 0:
+            self._valid_since = time
+
+    def stalled_s(self, time: float) -> float:
+        return time - self._valid_since
 
 
 def route_end(

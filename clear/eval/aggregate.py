@@ -3,8 +3,9 @@
 The unit is the route, not the episode: each route's numbers are first averaged over its evaluation
 seeds (``route_means``), then the table averages routes, so a route driven with more seeds does not
 weigh more. ``summarize`` gives, overall and per Bench2Drive ability:
-- DS, DS under LB2.0's penalties only (``driving_score_lb20``), RC, efficiency, comfort: means over routes
-  of the route means (``clear.envs.metrics`` says what each episode number measures);
+- DS (LB2.0's), our extended DS with the speeding factor (``driving_score_extended``), RC, efficiency,
+  comfort: means over routes of the route means (``clear.envs.metrics`` says what each episode number
+  measures);
 - SR (and ``ability_success_rate``, Bench2Drive's per-ability pass, where every episode carries it):
   100 x the mean over routes of the share of a route's seeds that succeeded;
 - ``infractions``: per kind, the sum over routes of the route's mean count, i.e. the expected count of
@@ -36,7 +37,7 @@ from clear.rollout.episode_result import EpisodeResult, RouteKey
 TABLE_METRICS: dict[str, tuple[str, float]] = {
     "driving_score": ("driving_score", 1.0),
     "success_rate": ("success", 100.0),
-    "driving_score_lb20": ("driving_score_lb20", 1.0),
+    "driving_score_extended": ("driving_score_extended", 1.0),
     "route_completion": ("route_completion", 1.0),
     "efficiency": ("efficiency", 1.0),
     "comfort": ("comfort", 1.0),

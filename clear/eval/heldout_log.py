@@ -10,6 +10,10 @@ and add no line; ``--force`` drives them again and does.
 The file is appended under an exclusive ``flock``, one ``write`` per line, so two evaluations finishing at
 once cannot interleave their lines; a line is written whole or (a crash mid-write) the reader names the
 bad line instead of guessing.
+
+Lines without ``route_limits`` (the first six, commit fc664e7) predate LB2.0's rules: their episodes
+ended by the short limits and their ``driving_score`` is what is now ``driving_score_extended`` (with the
+speeding factor); their ``driving_score_lb20`` is what is now ``driving_score``.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from typing import Any
 from clear.runs.provenance import HELDOUT_LOG
 
 DEFAULT_PATH = HELDOUT_LOG  # relative to the directory the stage runs in (the checkout)
-RESULT_KEYS = ("driving_score", "driving_score_lb20", "success_rate", "route_completion")
+RESULT_KEYS = ("driving_score", "driving_score_extended", "success_rate", "route_completion")
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,7 @@ class HeldoutDrive:
     routes: list[int]
     evaluation_seeds: int
     episodes: int
+    route_limits: str  # the rule set that ended unfinished routes (DriveEnvConfig.route_limits)
     result: dict[str, float]  # RESULT_KEYS over routes (route means of the episodes)
 
 
@@ -63,6 +68,7 @@ def drive_entry(
     baseline: str | None,
     routes: Sequence[int],
     seeds: int,
+    route_limits: str,
     summary: Mapping[str, Any],
 ) -> HeldoutDrive:
     """The log line of one (policy, suite) drive; ``summary``: ``clear.eval.aggregate.summarize`` of it."""
@@ -82,6 +88,7 @@ def drive_entry(
         routes=[int(r) for r in routes],
         evaluation_seeds=int(seeds),
         episodes=int(summary["episodes"]),
+        route_limits=route_limits,
         result={key: float(summary[key]) for key in RESULT_KEYS if key in summary},
     )
 

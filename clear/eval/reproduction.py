@@ -42,7 +42,7 @@ RATIO_TOLERANCE = 0.02  # relative: rounding a scaled budget to whole samples ma
 MIN_TRAINING_SEEDS = 5  # issue #25: >= 5 training seeds per RL arm
 MIN_EVALUATION_SEEDS = 2  # issue #25: >= 2 evaluation seeds per route for every row
 FINDING_KEYS = ("clear_vs_il", "action_space", "scaling")
-ROW_MEANS = {"success_rate": "sr_mean", "route_completion": "rc_mean", "driving_score_lb20": "ds_lb20_mean"}
+ROW_MEANS = {"success_rate": "sr_mean", "route_completion": "rc_mean", "driving_score_extended": "ds_extended_mean"}
 
 
 @dataclass(frozen=True)

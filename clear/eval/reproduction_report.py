@@ -127,7 +127,7 @@ def _per_seed(values: Mapping[str, Any]) -> str:
 def _finding_markdown(number: int, finding: Mapping[str, Any]) -> list[str]:
     text = [f"## {number}. {finding['title']}: **{finding['verdict']}**", "", finding["claim"], ""]
     header = ["row", "suite", "routes", "training seeds", "eval seeds", "samples", "batch", "DS", "DS 95 % CI"]
-    header += ["DS IQM [95 % CI]", "DS per training seed", "SR", "RC", "DS (LB2.0 terms)"]
+    header += ["DS IQM [95 % CI]", "DS per training seed", "SR", "RC", "DS extended (speeding 0.8)"]
     body = [
         [
             r["label"],
@@ -143,7 +143,7 @@ def _finding_markdown(number: int, finding: Mapping[str, Any]) -> list[str]:
             _per_seed(r["ds_per_seed"]),
             fmt(r["sr_mean"], 1),
             fmt(r["rc_mean"], 1),
-            fmt(r["ds_lb20_mean"], 1),
+            fmt(r["ds_extended_mean"], 1),
         ]
         for r in finding["rows"]
     ]

@@ -15,9 +15,11 @@ pursuit + speed PID in the CARLA world, whose handedness matches highway-env's: 
 Episode rules. Progress is the ego's arc length along the dense route (never decreasing); ``train``
 (CaRL) ends the episode at a collision or on leaving the driving lanes, ``leaderboard`` counts each
 collision event (LB2.0's de-duplication) and drives on. Both end it at route completion, at a route
-deviation (farther than ``route_deviation_distance`` from the route, LB's ``InRouteTest``), when blocked
-(no progress for ``blocked_timeout_s``) and at the route's time limit (``seconds_per_metre`` x length +
-``initial_seconds``: Leaderboard 1.0's route timeout, 0.8 s/m + 5 s). Red lights are the Leaderboard's
+deviation, when blocked and at the route's time limit (``protocol.RouteClock``): under ``leaderboard``
+with ``route_limits: lb20``, LB2.0's own (30 m, 180 s below 0.1 m/s, 300 s + 10 % of the speed limit per
+metre); otherwise farther than ``route_deviation_distance`` from the route, no progress for
+``blocked_timeout_s``, and ``seconds_per_metre`` x length + ``initial_seconds`` (Leaderboard 1.0's route
+timeout, 0.8 s/m + 5 s). Red lights are the Leaderboard's
 rule (``red_lights.RedLightCriterion``): a penalty under ``leaderboard``, the episode's end (with -P) under
 ``train``; stop signs likewise by scenario_runner's ``RunningStopTest`` rule (``stop_signs``).
 
@@ -62,7 +64,7 @@ from clear.envs.carla.world_view import CarlaWorldView
 from clear.envs.controller import WaypointController
 from clear.envs.drive_env import checked_action, drive_prompt, drive_spaces  # the task both backends share
 from clear.envs.metrics import comfort_violations
-from clear.envs.protocol import route_end
+from clear.envs.protocol import RouteClock, route_end
 from clear.envs.reward import progress_term, soft_penalties, step_reward
 
 log = logging.getLogger(__name__)
@@ -155,8 +157,13 @@ class CarlaDriveEnv(CarlaWorldView, gym.Env):
         self.max_steer_deg = float(self.ego.get_physics_control().wheels[0].max_steer_angle)
         self.time = 0.0
         self.progress = 0.0
-        self._last_progress_gain_time = 0.0
-        self.time_limit = self.backend.seconds_per_metre * self.dense.length + self.backend.initial_seconds
+        self.route_clock = RouteClock.for_route(
+            self.config.protocol,
+            self.config.route_limits,
+            self.backend.route_deviation_distance,
+            self.config.blocked_timeout_s,
+            self.backend.seconds_per_metre * self.dense.length + self.backend.initial_seconds,
+        )
         self.metrics = new_episode_metrics(self.dense.length, self.step_dt, self.config.protocol)
         self.infractions = CarlaInfractions(self.metrics)
         self.controller.reset()
@@ -246,13 +253,12 @@ class CarlaDriveEnv(CarlaWorldView, gym.Env):
         return counted
 
     def _transition(self, start: np.ndarray, collided: bool, broke_rule: str | None = None):
-        cfg, backend = self.config, self.backend
+        cfg = self.config
         position, heading, speed = self._pose()
         candidate, off_route = self.dense.project(position, self.progress)
         previous = self.progress
         if candidate > self.progress + 0.01:
             self.progress = min(candidate, self.dense.length)
-            self._last_progress_gain_time = self.time
         self.metrics.progress = self.progress
         delta_rc = (self.progress - previous) / self.dense.length
         self._follow_weather()
@@ -265,6 +271,7 @@ class CarlaDriveEnv(CarlaWorldView, gym.Env):
         on_route_lane = on_lane and (int(lane.road_id), int(lane.lane_id)) in self.dense.lanes_near(self.progress)
         on_route, off_road = lane_flags(on_route_lane, on_lane, cfg.protocol)
         speed_limit = self._speed_limit()
+        self.route_clock.tick(self.time, self.progress - previous, speed, speed_limit)
         traffic, background = self._traffic_speeds(position, heading)
         self.metrics.record_step(
             speed,
@@ -287,10 +294,10 @@ class CarlaDriveEnv(CarlaWorldView, gym.Env):
             termination, penalised = "off_road", True
         truncated = False
         if termination is None:
-            deviated = off_route > backend.route_deviation_distance
-            stalled = self.time - self._last_progress_gain_time
+            clock = self.route_clock
+            deviated = off_route > clock.deviation_m
             termination, truncated = route_end(
-                self.metrics, deviated, stalled, cfg.blocked_timeout_s, self.time, self.time_limit
+                self.metrics, deviated, clock.stalled_s(self.time), clock.blocked_s, self.time, clock.time_limit
             )
         comfortable = not comfort_violations(
             np.array(self.metrics.speeds[-5:]), np.array(self.metrics.headings[-5:]), self.step_dt

@@ -95,8 +95,8 @@ def carla_summary(metrics: EpisodeMetrics, termination: str) -> dict[str, Any]:
         raise ValueError(f"metrics have no counters for {missing}: build them with new_episode_metrics")
     summary = metrics.summary(termination)
     rc = metrics.route_completion
-    summary["driving_score"] = rc * metrics.penalty_product(CARLA_PENALTY_COEFFICIENTS)
-    summary["driving_score_lb20"] = rc * metrics.penalty_product(CARLA_LB20_COEFFICIENTS)
+    summary["driving_score"] = rc * metrics.penalty_product(CARLA_LB20_COEFFICIENTS)
+    summary["driving_score_extended"] = rc * metrics.penalty_product(CARLA_PENALTY_COEFFICIENTS)
     return summary
 
 
