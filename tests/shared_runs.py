@@ -77,6 +77,10 @@ TINY_PIPELINE = (
     "evaluate.route_limit=1",
     "evaluate.seeds=1",
     "evaluate.video.routes=[{suite: bench2drive, route_id: 0}]",
+    # The short route limits in validation and evaluation: LB2.0's (the default) let an untrained policy
+    # stand 180 s or crawl to a 300 s+ time-out per route, and what these runs test does not depend on
+    # them (tests/test_leaderboard_protocol.py tests LB2.0's).
+    "finetune.env.route_limits=short",  # evaluate.env is finetune's (full.py wires it)
 )
 
 

@@ -145,6 +145,7 @@ def _overrides(root, vla_checkpoint, **extra):
         "simulators.restart_timeout_s": 120,
         "policy.hidden": 32,
         "validation.every_samples": 0,  # the smoke run drives the validation mini-suite (SMOKE_VALIDATION)
+        "env.route_limits": "short",  # validation under LB2.0's limits: an untrained policy's route runs 180 s+
     }
     settings.update(extra)
     return [f"{key}={value}" for key, value in settings.items()]

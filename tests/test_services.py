@@ -59,6 +59,7 @@ TINY = (  # the budgets of tests/test_main_jobs.py: the whole pipeline in about 
     "evaluate.route_limit=1",
     "evaluate.seeds=1",
     "ablation.seeds=1",
+    "finetune.env.route_limits=short",  # as tests/shared_runs.py's TINY_PIPELINE (evaluate's env is finetune's)
 )
 
 
