@@ -45,6 +45,7 @@ from clear.config import (
     to_dict,
     validate_section,
 )
+from clear.data.mlflow_dataset import prep_dataset
 from clear.data.shards import (
     TOKENIZER_FILE,
     DatasetError,
@@ -271,6 +272,8 @@ class PrepRecipe:
             step=0,
         )
         self.tracker.log_artifact(path)
+        location = self.stage.store.remote(root) if self.stage.store is not None else root
+        self.tracker.log_dataset(prep_dataset(manifest, location), context="output")
         shard_files = [root / e["file"] for e in shards]
         # Under a store runs_root each task uploaded its shard, checked above against the task's checksum
         # (without a store, complete() has nothing to upload and ignores ``published``).

@@ -29,6 +29,7 @@ from clear.config import (
     stage_main,
     validate_section,
 )
+from clear.data.mlflow_dataset import prep_dataset
 from clear.il.dataset import dataset_content_hash, open_training_set
 from clear.il.learner import CHECKPOINT_FILE, run_il_learner
 from clear.models.vla_config import VLAConfig
@@ -190,6 +191,8 @@ class PretrainRecipe:
     def run(self) -> None:
         cfg = self.config
         assert self.stage is not None
+        # The runs table's Dataset column: what this run trains on (logged again on a resume: MLflow keeps one).
+        self.tracker.log_dataset(prep_dataset(self.manifest, cfg.data_dir), context="training")
         loop_config = {
             "config": cfg,
             "run_id": self.tracker.run_id,

@@ -2,11 +2,14 @@
 checkpoint that rebuilds its model, a rerun of the same identity reuses it. (Resume after a kill, new
 identities for changed configs or data: tests/test_stage_identity.py.)"""
 
+import json
+
 import numpy as np
 import pytest
 from mlflow.tracking import MlflowClient
 
 from clear.config import ConfigError, StageInputError, load_config
+from clear.il.dataset import dataset_content_hash
 from clear.models.checkpoint import load_checkpoint
 from clear.runs.recipe import run_stage
 from pipelines import pretrain
@@ -44,6 +47,7 @@ def pretrained(ray_cluster, tmp_path_factory):
         "batch_size=16",
         f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}",
         f"tracking.artifact_root={root / 'art'}",
+        "tracking.system_metrics_interval_s=1",  # the default 10 s would log none in a run this short
     ]
     recipe, final, _ = _run_pretrain(overrides)
     return recipe, final, overrides, root, ray_cluster
@@ -66,6 +70,34 @@ def test_pretraining_lowers_validation_l2_and_logs_to_mlflow(pretrained):
     assert run.data.params["model.preset"] == "tiny" and run.data.params["optim.weight_decay"] == "0.1"
     assert [a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")] == ["checkpoints/vla.pt"]
     assert run.data.tags["rank0_node_id"] == cluster.learner_node_id  # learners land by the learner tag
+    # MLflow's own system metrics, sampled while the stage worked (steps 0, 1, ...).
+    cpu = client.get_metric_history(run.info.run_id, "system/cpu_utilization_percentage")
+    assert len(cpu) >= 2 and [m.step for m in cpu] == list(range(len(cpu)))
+    assert 0.0 <= min(m.value for m in cpu) and max(m.value for m in cpu) <= 100.0
+    assert run.data.metrics["system/system_memory_usage_megabytes"] > 0
+
+
+def test_prep_s_dataset_is_the_pretrain_run_s_mlflow_input_and_prep_s_output(pretrained):
+    recipe, _, _, root, _ = pretrained
+    client = MlflowClient(tracking_uri=recipe.tracker.uri)
+    run = client.get_run(recipe.tracker.run_id)
+    (prep_run,) = client.search_runs([run.info.experiment_id], "attributes.run_name = 'prep 4 routes'")
+    splits = {split: entry["samples"] for split, entry in recipe.manifest["splits"].items()}
+    for logged, context in ((run, "training"), (prep_run, "output")):
+        (item,) = logged.inputs.dataset_inputs
+        dataset = item.dataset
+        assert {tag.key: tag.value for tag in item.tags} == {"mlflow.data.context": context}
+        assert dataset.name == "clear-expert-drives" and dataset.digest == dataset_content_hash(recipe.manifest)
+        assert (
+            json.loads(dataset.source)["uri"]
+            == (root / "runs" / "prep" / recipe.manifest["identity"]).resolve().as_uri()
+        )
+        columns = {c["name"]: c["type"] for c in json.loads(dataset.schema)["mlflow_colspec"]}
+        assert columns["image"] == "binary" and columns["prompt"] == "string" and len(columns) == 14
+        assert json.loads(dataset.profile) == {
+            "num_rows": recipe.manifest["samples"],
+            **{f"{split}_rows": rows for split, rows in splits.items()},
+        }
 
 
 def test_final_checkpoint_rebuilds_the_model(pretrained):

@@ -13,6 +13,7 @@ step (see ``MetricBuffer``). A stage's run is reopened, not replaced, when the s
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 import urllib.error
@@ -22,12 +23,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mlflow.entities import Metric, Param, RunTag
+from mlflow.entities import DatasetInput, InputTag, Metric, Param, RunTag
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
+from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
 
-from clear.config import ConfigError
+from clear.config import ConfigError, check
 from clear.runs.provenance import source_tags
+
+# A new sqlite store announces "Creating initial MLflow database tables..." at INFO on MLflow's console
+# handler: nothing for a user to act on, so the main job's console leaves it out.
+logging.getLogger("mlflow.store.db.utils").setLevel(logging.WARNING)
 
 PARAM_VALUE_LIMIT = 6000  # MLflow's limit on one param value
 PARENT_TAG = "mlflow.parentRunId"  # MLflow's own tag for nested runs (the UI folds children under it)
@@ -41,12 +47,16 @@ class TrackingConfig:
     tracking_uri: str = "sqlite:///mlflow.db"  # sqlite file (local) or http://host:port of an MLflow server
     experiment: str = "clear"  # MLflow experiment the stage's runs go to
     artifact_root: str = "mlartifacts"  # where a new local experiment stores artifacts (made absolute)
+    # MLflow's system metrics (system/cpu_utilization_percentage, system/system_memory_usage_megabytes, ...,
+    # GPU ones where present) every this many seconds while a stage works; 0: off (clear/runs/system_metrics.py)
+    system_metrics_interval_s: float = 10.0
 
     def validate(self) -> None:
         """Raise ``ConfigError`` naming the first bad key (relative to this config)."""
         for key in ("tracking_uri", "experiment", "artifact_root"):
             if not str(getattr(self, key)).strip():
                 raise ConfigError(f"config key '{key}': must be a non-empty string, got {getattr(self, key)!r}")
+        check(self, "system_metrics_interval_s", ge=0)
 
 
 def resolve_tracking_uri(uri: str) -> str:
@@ -174,6 +184,13 @@ class Tracker:
 
     def log_artifact(self, path: str | os.PathLike, artifact_path: str | None = None) -> None:
         self.client.log_artifact(self.active_run_id, str(path), artifact_path)
+
+    def log_dataset(self, dataset: Any, context: str) -> None:
+        """Log an ``mlflow.data`` dataset on the run, with its context (``training``, ``output``, ...).
+
+        ``_to_mlflow_entity`` is how MLflow's own ``MlflowClient.log_inputs`` example builds the input."""
+        entity = dataset._to_mlflow_entity()
+        self.client.log_inputs(self.active_run_id, [DatasetInput(entity, [InputTag(MLFLOW_DATASET_CONTEXT, context)])])
 
     def set_tag(self, key: str, value: str) -> None:
         self.client.set_tag(self.active_run_id, key, value)
