@@ -8,7 +8,7 @@ config, an MLflow ``Tracker`` and the steps below. ``run_stage`` drives every st
     recipe.stage = StageRun(...)                  # <runs_root>/<name>/<identity>/, locked by open()
     result = recipe.stage.open(params, recipe.tags())  # a verified earlier result, or None: work to do
     if result is None:
-        recipe.setup(); recipe.run()
+        recipe.setup(); recipe.run()                 # MLflow's system metrics sampled meanwhile
         result = recipe.stage.complete(...)       # recipe.outputs(): complete.json, FINISHED, latest
     recipe.stage.close(status); recipe.cleanup()  # always: FINISHED, FAILED, or KILLED (Ctrl-C, re-raised)
 
@@ -19,6 +19,8 @@ run's latest metrics), which is all ``full.py`` and ``ablate.py`` chain from one
 from __future__ import annotations
 
 import dataclasses
+import logging
+import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +28,12 @@ from typing import Any, Protocol
 
 from clear.config import to_dict
 from clear.runs.stages import StageOptions, StageResult, StageRun
+from clear.runs.system_metrics import system_metrics
 from clear.runs.tracking import Tracker
+
+# One line as a stage starts and as it ends or is reused (shown where the command logs INFO: full, ablate,
+# evaluate, finetune); a failure is the error's own line.
+_log = logging.getLogger("clear.stage")
 
 
 class Recipe(Protocol):
@@ -91,11 +98,18 @@ def run_stage(recipe: Recipe) -> StageResult:
             recipe.config.runs_root, recipe.name, identity, recipe.tracker, recipe.options, label=label
         )
         result = recipe.stage.open(to_dict(recipe.config), recipe.tags())
+        name = label or recipe.name
         if result is None:
-            recipe.setup()
-            recipe.run()
+            began = time.monotonic()
+            _log.info("%s: started (identity %s)", name, identity)
+            with system_metrics(recipe.tracker, recipe.config.tracking.system_metrics_interval_s):
+                recipe.setup()
+                recipe.run()
             made = recipe.outputs()
             result = recipe.stage.complete(made.outputs, made.files, made.published)
+            _log.info("%s: done in %.0f s (%s)", name, time.monotonic() - began, result.folder)
+        else:
+            _log.info("%s: reused (%s, made by MLflow run %s)", name, result.folder, result.producer_run_id)
         status = "FINISHED"
     except KeyboardInterrupt:
         status = "KILLED"
