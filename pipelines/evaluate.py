@@ -309,9 +309,9 @@ class EvaluateRecipe:
         rows = RowCache(cfg.runs_root, refresh=self.options.force)
         keys = {(label, suite): self._row_key(label, suite, jobs[suite]) for label in cfg.policies for suite in jobs}
         found = {(label, suite): rows.load(key, jobs[suite], label) for (label, suite), key in keys.items()}
-        progress = EpisodeProgress(sum(len(jobs[suite]) for (_, suite), row in found.items() if row is None))
+        to_drive = sum(len(jobs[suite]) for (_, suite), row in found.items() if row is None)
         open_loop: dict[str, dict[str, float]] = {}
-        with tempfile.TemporaryDirectory(prefix="evaluate-video-") as record_dir:
+        with EpisodeProgress(to_drive) as progress, tempfile.TemporaryDirectory(prefix="evaluate-video-") as record_dir:
             for label, source in cfg.policies.items():
                 assert source is not None
                 records = bool(cfg.video.routes) and label in cfg.video.policies

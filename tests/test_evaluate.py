@@ -97,6 +97,9 @@ def _overrides(inputs, root: Path, *extra: str) -> list[str]:
         f"tracking.tracking_uri=sqlite:///{root / 'mlflow.db'}",
         f"tracking.artifact_root={root / 'art'}",
         f"heldout_log={root / 'heldout_log.jsonl'}",
+        # The short route limits: LB2.0's (the default) let an untrained policy stand 180 s or crawl to a
+        # 300 s+ time-out per route (tests/test_leaderboard_protocol.py tests them).
+        "env.route_limits=short",
         *extra,
     ]
 
@@ -392,7 +395,7 @@ def test_every_held_out_drive_is_one_line_of_the_held_out_log(evaluated):
         assert line["identity"] == recipe.identity and line["mlflow_run_id"] == summary["run_id"]
         assert line["compared"] == ["IL", "CLEAR", "expert"] and line["baseline"] == "IL"
         assert line["routes"] == recipe.config.route_ids("bench2drive") and line["evaluation_seeds"] == 2
-        assert line["episodes"] == 4 and line["commit"] == recipe.commit and line["route_limits"] == "lb20"
+        assert line["episodes"] == 4 and line["commit"] == recipe.commit and line["route_limits"] == "short"
         table = summary["closed_loop"][label]["bench2drive"]
         for key in ("driving_score", "success_rate", "route_completion"):
             assert line["result"][key] == pytest.approx(table[key]), (label, key)
@@ -462,6 +465,11 @@ def test_end_to_end_logs_tables_plots_and_video_to_mlflow(evaluated):
             assert got[key] == value or (math.isnan(got[key]) and math.isnan(value)), key
         metric = client.get_metric_history(run.info.run_id, f"{label}/bench2drive/driving_score")[0].value
         assert metric == pytest.approx(summary["closed_loop"][label]["bench2drive"]["driving_score"])
+    # MLflow holds what a user compares; infraction counts and rates, km and counts stay in the files.
+    logged = client.get_run(run.info.run_id).data.metrics
+    assert {"IL/bench2drive/route_completion", "CLEAR/bench2drive/driving_score_ci_low"} <= logged.keys()
+    assert not [k for k in logged if "infractions" in k or k.endswith(("/distance_km", "/episodes", "/routes"))]
+    assert all(k.rsplit("/", 1)[1] in ("driving_score", "ability_success_rate") for k in logged if "/abilities/" in k)
     # Every policy met the same routes with the same reset seeds (what the paired comparison needs).
     episodes = {
         label: {(r.route_id, r.seed) for r in results if r.policy == label} for label in ("IL", "CLEAR", "expert")

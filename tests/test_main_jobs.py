@@ -85,6 +85,11 @@ def test_full_pipeline_runs_prep_then_pretrain_then_finetune(tiny_pipeline):
     # A quiet console: Ray Train's report dicts and checkpoint paths stay out (cluster.train_log_level WARNING).
     console = (root / "stderr.txt").read_text()
     assert "Reporting training result" not in console and "Checkpoint successfully created" not in console
+    # One line as each stage starts and ends; the evaluation's episodes on one progress bar, not in lines.
+    for name in ("prep 2 routes", "pretrain tiny 1 ep", "finetune waypoint 128 seed 0", "evaluate IL/CLEAR/expert"):
+        assert f"{name}: started (identity " in console and f"{name}: done in " in console, name
+    assert "evaluate: 100%" in console and "routes x seeds" not in console
+    assert "Creating initial MLflow database tables" not in console and "Ray already initialised" not in console
     # The parent run carries the headline numbers, so two pipelines compare without opening children.
     from mlflow.tracking import MlflowClient
 

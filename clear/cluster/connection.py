@@ -90,7 +90,7 @@ def connect(config: ClusterConfig | None = None) -> bool:
     config = config if config is not None else ClusterConfig()
     config.validate()
     if ray.is_initialized():
-        log.info("Ray already initialised; keeping the existing connection")
+        log.debug("Ray already initialised; keeping the existing connection")
         return False
     if config.address is None:
         # address="local" always starts a new embedded instance; without it ray.init() silently

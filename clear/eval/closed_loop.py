@@ -7,8 +7,7 @@ suite): a pool's envs drive one suite in one action space. Episodes follow the l
 
 from __future__ import annotations
 
-import logging
-import time
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 
@@ -20,8 +19,6 @@ from clear.rollout import SimPoolConfig, build_pool
 from clear.rollout.episode_result import EpisodeResult
 from clear.rollout.episode_runner import EpisodeJob, EpisodeRunner
 from clear.rollout.stepper import CollectionConfig
-
-log = logging.getLogger("clear.evaluate")
 
 HELD_OUT_SUITES = ("longest6", "bench2drive")  # the train suite is what finetune drove: never evaluated on
 PROTOCOL = "leaderboard"
@@ -53,30 +50,26 @@ def check_backend_rows(env: DriveEnvConfig, suites: Sequence[str], records_video
 
 
 class EpisodeProgress:
-    """Episodes done / total over the whole evaluation, with an ETA, logged about 50 times."""
+    """One progress bar over the whole evaluation's episodes, with its ETA and the row being driven
+    (on stderr, redrawn at most every 2 s); a context manager that closes it."""
 
     def __init__(self, total: int):
-        self.total, self.done, self.started = total, 0, time.monotonic()
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, desc="evaluate", unit="episode", file=sys.stderr, mininterval=2.0)
 
     def callback(self, label: str) -> OnResult:
         def on_result(result: EpisodeResult, done: int, total: int) -> None:
-            self.done += 1
-            if self.done == self.total or self.done % max(1, self.total // 50) == 0:
-                elapsed = time.monotonic() - self.started
-                eta = elapsed / self.done * (self.total - self.done)
-                log.info(
-                    "evaluate: %d/%d episodes (%s %s: %d/%d routes x seeds), %.0f s elapsed, ETA %.0f s",
-                    self.done,
-                    self.total,
-                    label,
-                    result.suite,
-                    done,
-                    total,
-                    elapsed,
-                    eta,
-                )
+            self.bar.set_postfix_str(f"{label} {result.suite} {done}/{total}", refresh=False)
+            self.bar.update(1)
 
         return on_result
+
+    def __enter__(self) -> EpisodeProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.close()
 
 
 def drive_suite(

@@ -182,7 +182,7 @@ def log_report(
     metrics: dict[str, float] = {}
     for label, per_suite in summaries.items():
         for suite, summary in per_suite.items():
-            metrics.update(flat_metrics(f"{label}/{suite}", summary))
+            metrics.update(compared_metrics(f"{label}/{suite}", summary))
     for d in differences:
         name = f"{d.policy}/{d.suite}/vs_{d.baseline}/{d.result.metric}"
         metrics.update({name: d.result.mean, f"{name}_ci_low": d.result.low, f"{name}_ci_high": d.result.high})
@@ -196,16 +196,31 @@ def log_report(
         tracker.log_artifact(path, artifact_path=None if str(relative) == "." else str(relative))
 
 
-def flat_metrics(prefix: str, summary: Mapping[str, Any]) -> dict[str, float]:
-    """A summary's numbers as MLflow metric names: ``CLEAR/longest6/driving_score``, nested with '/'."""
-    out: dict[str, float] = {}
-    for key, value in summary.items():
-        if isinstance(value, dict):
-            out.update(flat_metrics(f"{prefix}/{key}", value))
-        elif key == "driving_score_ci":
-            out[f"{prefix}/driving_score_ci_low"], out[f"{prefix}/driving_score_ci_high"] = map(float, value)
-        elif isinstance(value, (int, float)) and not isinstance(value, bool):
-            out[f"{prefix}/{key}"] = float(value)
+# What a user compares across runs: the table's columns, per policy and suite, and Bench2Drive's per-ability
+# numbers. The rest (every infraction count and rate per km, km driven, episode and route counts) stays in
+# the run's files: tables/*.md, results/episodes.csv and summary.json (issue #26 item 7: 568 metrics before).
+COMPARED = (
+    "driving_score",
+    "driving_score_extended",
+    "success_rate",
+    "route_completion",
+    "efficiency",
+    "comfort",
+    "ability_success_rate",
+)
+COMPARED_PER_ABILITY = ("driving_score", "ability_success_rate")
+
+
+def compared_metrics(prefix: str, summary: Mapping[str, Any]) -> dict[str, float]:
+    """A suite summary's compared numbers as MLflow metric names: ``CLEAR/longest6/driving_score``, the DS
+    interval as ``.../driving_score_ci_low`` / ``_ci_high``, ``.../abilities/<ability>/<metric>``."""
+    out = {f"{prefix}/{key}": float(summary[key]) for key in COMPARED if key in summary}
+    if "driving_score_ci" in summary:
+        out[f"{prefix}/driving_score_ci_low"], out[f"{prefix}/driving_score_ci_high"] = map(
+            float, summary["driving_score_ci"]
+        )
+    for ability, values in summary.get("abilities", {}).items():
+        out.update({f"{prefix}/abilities/{ability}/{k}": float(values[k]) for k in COMPARED_PER_ABILITY if k in values})
     return out
 
 

@@ -246,7 +246,9 @@ class _Drive:
         total = len(self.jobs)
         if self.runner.on_result is not None:
             self.runner.on_result(result, self.done, total)
-        if self.done == total or self.done % max(1, total // PROGRESS_LOGS) == 0:
+        # A caller with its own progress (evaluate's bar) gets the results; the lines are for the others.
+        shown = self.runner.on_result is None
+        if shown and (self.done == total or self.done % max(1, total // PROGRESS_LOGS) == 0):
             elapsed = time.monotonic() - self.started
             eta = elapsed / self.done * (total - self.done)
             log.info("%s: routes %d/%d done, %.0f s elapsed, ETA %.0f s", job.suite, self.done, total, elapsed, eta)
