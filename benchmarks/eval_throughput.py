@@ -50,6 +50,7 @@ from _env_runner import ChunkedRunner  # noqa: E402
 from clear.benchmarking import connect_fresh_local_ray, emit, json_stdout, machine_info, progress  # noqa: E402
 from clear.cluster.connection import ClusterConfig, shutdown  # noqa: E402
 from clear.envs import DriveEnv, make_env_config  # noqa: E402
+from clear.envs.protocol import ROUTE_LIMITS  # noqa: E402
 from clear.envs.routes import suite_size  # noqa: E402
 from clear.eval.closed_loop import HELD_OUT_SUITES, PROTOCOL, drive_suite  # noqa: E402
 from clear.eval.policies import EXPERT, LoadedPolicy, load_acting_policy  # noqa: E402
@@ -109,10 +110,16 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seeds", type=int, default=2, help="evaluation seeds per route")
     parser.add_argument("--backend", choices=("ray", "local"), default="ray", help="where both paths' pools run")
     parser.add_argument("--quick", action="store_true", help="1 bench2drive route, 1 seed: a smoke run")
+    parser.add_argument(
+        "--route-limits", choices=ROUTE_LIMITS, default="lb20", help="env.route_limits (--quick: short)"
+    )
     args = parser.parse_args(argv)
     routes, seeds = (1, 1) if args.quick else (args.routes, args.seeds)
     suites = ("bench2drive",) if args.quick else HELD_OUT_SUITES  # longest6 episodes are ~1000 steps
+    # The smoke run keeps the short limits: under LB2.0's the random-weight IL may stand 180 s on its route.
+    route_limits = "short" if args.quick else args.route_limits
     stage = EvaluateConfig(route_limit=routes, seeds=seeds)
+    stage.env.route_limits = route_limits
     pools = {"old": OLD_SIMULATORS, "new": stage.simulators}
     paths = {
         path: (replace(pool, backend=args.backend), collection)
@@ -168,6 +175,7 @@ def main(argv: list[str] | None = None) -> dict:
                 "suites": list(suites),
                 "routes_per_suite": routes,
                 "seeds": seeds,
+                "route_limits": route_limits,
                 "backend": args.backend,
                 "rows": "IL (tiny VLA, random weights) and the expert; CLEAR costs IL's forward",
                 "old": {

@@ -151,6 +151,7 @@ def test_env_speed_quick_drives_bit_identical_episodes_on_both_engines():
 def test_eval_throughput_quick_times_both_paths_on_the_same_jobs():
     result = _run_json("eval_throughput.py", "--quick", "--backend", "local")
     assert result["setup"]["quick"] is True and result["setup"]["backend"] == "local"
+    assert result["setup"]["route_limits"] == "short"  # the smoke run: a random IL under LB2.0 may stand 180 s
     assert result["setup"]["suites"] == ["bench2drive"]  # longest6's ~1000-step episodes only at full size
     for path in ("old", "new"):
         for row in ("IL", "expert"):

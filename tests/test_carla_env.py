@@ -227,11 +227,18 @@ def test_leaving_the_road_ends_a_training_episode_as_a_layout_collision(tmp_path
 
 
 def test_a_stopped_ego_is_blocked_and_the_route_times_out_by_its_length(tmp_path):
-    env, _ = make(tmp_path, protocol="leaderboard", blocked_timeout_s=3.0)
+    env, _ = make(tmp_path, protocol="leaderboard", route_limits="short", blocked_timeout_s=3.0)
     env.reset(seed=0, options={"route_id": 0})
     *_, info = drive(env, np.array([0.0, 0.0, 0.0, 0.0, 0.0]))
     assert info["episode_metrics"]["termination"] == "blocked"
-    assert env.time_limit == pytest.approx(0.8 * 119.0 + 5.0, abs=1.0)  # LB1.0: 0.8 s/m + 5 s
+    assert env.route_clock.time_limit == pytest.approx(0.8 * 119.0 + 5.0, abs=1.0)  # LB1.0: 0.8 s/m + 5 s
+
+
+def test_under_lb20_limits_the_route_clock_is_lb20_s(tmp_path):
+    env, _ = make(tmp_path, protocol="leaderboard", blocked_timeout_s=3.0)  # route_limits: lb20, the default
+    env.reset(seed=0, options={"route_id": 0})
+    clock = env.route_clock
+    assert (clock.deviation_m, clock.blocked_s, clock.time_limit) == (30.0, 180.0, 300.0)
 
 
 def test_a_route_in_another_town_loads_that_map_once_keeping_synchronous_mode(tmp_path):

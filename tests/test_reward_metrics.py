@@ -29,7 +29,8 @@ def test_driving_score_is_rc_times_penalty_product():
     m.add_infraction("speeding")
     summary = m.summary("collision")
     assert summary["route_completion"] == pytest.approx(75.0)
-    assert summary["driving_score"] == pytest.approx(75.0 * 0.6 * 0.8)
+    assert summary["driving_score_extended"] == pytest.approx(75.0 * 0.6 * 0.8)  # our speeding factor in
+    assert summary["driving_score"] == pytest.approx(75.0 * 0.6)  # LB2.0's: no speeding infraction
     assert summary["success"] is False
     with pytest.raises(KeyError, match="unknown infraction"):
         m.add_infraction("jaywalking")
@@ -108,7 +109,8 @@ def test_speed_limit_violation_case():
     assert m["termination"] == "route_completed"
     assert m["infractions"]["speeding"] == 1
     assert m["success"] is False
-    assert m["driving_score"] == pytest.approx(100.0 * 0.8)
+    assert m["driving_score_extended"] == pytest.approx(100.0 * 0.8)
+    assert m["driving_score"] == pytest.approx(100.0)  # LB2.0 has no speeding infraction
 
 
 def test_open_loop_metrics_by_hand():
