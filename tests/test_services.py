@@ -191,7 +191,8 @@ def services(tmp_path_factory) -> Iterator[Services]:
                     "--workers=1",
                 ],
                 cwd=tmp,
-                env=env,
+                # as infra/mlflow/mlflow-server.sh runs it: no server jobs, so no huey consumer processes
+                env={**env, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 start_new_session=True,

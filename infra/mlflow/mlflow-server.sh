@@ -10,6 +10,7 @@
 #   MLFLOW_WORKERS                server worker processes (default 4)
 #   MLFLOW_ALLOWED_HOSTS          Host headers served (default: MLFLOW_HOST and MLFLOW_HOST:MLFLOW_PORT)
 #   MLFLOW                        the mlflow executable (default: mlflow on PATH)
+#   MLFLOW_SERVER_ENABLE_JOB_EXECUTION  MLflow's server jobs (default here: false, none are used)
 set -euo pipefail
 
 : "${MLFLOW_BACKEND_STORE_URI:?set MLFLOW_BACKEND_STORE_URI=postgresql://user@db-host:5432/mlflow}"
@@ -28,6 +29,10 @@ case "$MLFLOW_BACKEND_STORE_URI" in
     echo "mlflow-server: MLFLOW_BACKEND_STORE_URI must be postgresql://...; got '${MLFLOW_BACKEND_STORE_URI%%://*}://...'" >&2
     exit 2 ;;
 esac
+
+# CLEAR schedules no MLflow server jobs (GenAI judges, prompt optimisation); left on, MLflow 3.18 starts
+# eight huey consumer processes beside the server, seen eating CPU on a 2-core machine.
+export MLFLOW_SERVER_ENABLE_JOB_EXECUTION="${MLFLOW_SERVER_ENABLE_JOB_EXECUTION:-false}"
 
 # --serve-artifacts: clients upload and download through the server (mlflow-artifacts:/), so learner and
 # simulator nodes need no credentials for the artifact store, only the route to this address.
