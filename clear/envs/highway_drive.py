@@ -223,9 +223,7 @@ class DriveEnv(gym.Env):
         if termination is None:  # else (train protocol) the collision / excursion ends the episode
             clock = self.route_clock
             deviated = not on_route and self._distance_to_route(ego.position) > clock.deviation_m
-            termination, truncated = route_end(
-                self.metrics, deviated, clock.stalled_s(self.time), clock.blocked_s, self.time, clock.time_limit
-            )
+            termination, truncated = route_end(self.metrics, deviated, clock, self.time)
 
         recent = self.metrics
         violations = comfort_violations(np.array(recent.speeds[-5:]), np.array(recent.headings[-5:]), self.step_dt)

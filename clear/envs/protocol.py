@@ -181,11 +181,9 @@ class RouteClock:
         return time - self._valid_since
 
 
-def route_end(
-    metrics: EpisodeMetrics, deviated: bool, stalled_s: float, blocked_timeout_s: float, time: float, time_limit: float
-) -> tuple[str | None, bool]:
+def route_end(metrics: EpisodeMetrics, deviated: bool, clock: RouteClock, time: float) -> tuple[str | None, bool]:
     """The route-ending rules of every protocol and backend, in order: a route deviation, completion,
-    blocked (no progress for ``blocked_timeout_s``), then the time limit, the one truncation.
+    blocked (longer than ``clock.blocked_s``), then the time limit, the one truncation.
 
     Records the infraction that ends the route; returns (termination or None, truncated).
     """
@@ -194,10 +192,10 @@ def route_end(
         return "route_deviation", False
     if metrics.completed:
         return "route_completed", False
-    if stalled_s > blocked_timeout_s:
+    if clock.stalled_s(time) > clock.blocked_s:
         metrics.add_infraction("blocked")
         return "blocked", False
-    if time >= time_limit:
+    if time >= clock.time_limit:
         metrics.add_infraction("timeout")
         return "timeout", True
     return None, False

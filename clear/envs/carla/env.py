@@ -296,9 +296,7 @@ class CarlaDriveEnv(CarlaWorldView, gym.Env):
         if termination is None:
             clock = self.route_clock
             deviated = off_route > clock.deviation_m
-            termination, truncated = route_end(
-                self.metrics, deviated, clock.stalled_s(self.time), clock.blocked_s, self.time, clock.time_limit
-            )
+            termination, truncated = route_end(self.metrics, deviated, clock, self.time)
         comfortable = not comfort_violations(
             np.array(self.metrics.speeds[-5:]), np.array(self.metrics.headings[-5:]), self.step_dt
         )[-1:].any()
